@@ -1,0 +1,1 @@
+"""sibcl_fg.data: see the module docstrings."""

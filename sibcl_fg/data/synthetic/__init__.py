@@ -1,0 +1,1 @@
+"""sibcl_fg.data.synthetic: see the module docstrings."""

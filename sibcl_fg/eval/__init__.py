@@ -1,0 +1,1 @@
+"""sibcl_fg.eval: see the module docstrings."""

@@ -1,0 +1,1 @@
+"""sibcl_fg.fusion: see the module docstrings."""

@@ -1,0 +1,34 @@
+"""Geometry core: batched SE(3) poses, the 3-DoF map pose, pinhole cameras, the satellite
+projection and geodesy. Torch + numpy, no file I/O."""
+
+from sibcl_fg.geometry.camera import Camera
+from sibcl_fg.geometry.geodesy import (
+    LocalFrame,
+    latlon_to_pixel,
+    latlon_to_tile,
+    meters_per_pixel,
+    oxts_to_poses,
+    pixel_to_latlon,
+)
+from sibcl_fg.geometry.map_pose import MapPose, heading_of, lateral_longitudinal, pose_errors
+from sibcl_fg.geometry.pose import Pose, wrap_angle
+from sibcl_fg.geometry.satellite import J_uv_pose, SatelliteProjection, body_to_sat_uv
+
+__all__ = [
+    "Camera",
+    "J_uv_pose",
+    "LocalFrame",
+    "MapPose",
+    "Pose",
+    "SatelliteProjection",
+    "body_to_sat_uv",
+    "heading_of",
+    "lateral_longitudinal",
+    "latlon_to_pixel",
+    "latlon_to_tile",
+    "meters_per_pixel",
+    "oxts_to_poses",
+    "pixel_to_latlon",
+    "pose_errors",
+    "wrap_angle",
+]

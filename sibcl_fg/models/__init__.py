@@ -1,0 +1,1 @@
+"""sibcl_fg.models: see the module docstrings."""

@@ -1,0 +1,1 @@
+"""sibcl_fg.odometry: see the module docstrings."""

@@ -1,0 +1,1 @@
+"""sibcl_fg.solver: see the module docstrings."""
