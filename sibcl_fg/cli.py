@@ -60,6 +60,55 @@ def demo(
     run_demo(out)
 
 
+@app.command()
+def synth(
+    town: str = typer.Option("suburb", help="Town style: downtown, suburb or rural."),
+    seed: int = typer.Option(0, help="World seed (town, drives, sensors)."),
+    drives: int = typer.Option(2, help="Drives in the town (the last one is test1)."),
+    frames: int = typer.Option(300, help="Frames per drive (10 Hz)."),
+    size: float = typer.Option(500.0, help="Side of the town core (m)."),
+    margin: float = typer.Option(None, help="Fields around the core on each side (m)."),
+    test_town: str = typer.Option(
+        None, "--test-town", help="Style of a second town (seed + 1000) for test2_files.txt."
+    ),
+    out: Path = typer.Option(Path("outputs/synth"), help="Output folder."),
+) -> None:
+    """Generate a synthetic world in the KITTI raw / KITTI-CVL / XYZ-tile layouts.
+
+    Dates: each town gets the folder `2030_01_<DD>`, DD = 1 + (seed + 7 * style) % 28 (style
+    0 downtown, 1 suburb, 2 rural). Re-running with the same arguments gives the same bytes.
+    """
+    from tqdm import tqdm
+
+    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.data.synthetic.world import TOWN_STYLES
+
+    for style in (town, test_town):
+        if style is not None and style not in TOWN_STYLES:
+            raise typer.BadParameter(f"unknown town style {style!r}; use one of {TOWN_STYLES}")
+    bar = tqdm(total=0, unit="frame", desc="synth", disable=None)
+
+    def on_total(n: int) -> None:
+        bar.total = n
+        bar.refresh()
+
+    doc = synthesize(
+        out,
+        style=town,
+        seed=seed,
+        n_drives=drives,
+        frames=frames,
+        size_m=size,
+        test_style=test_town,
+        margin_m=margin,
+        progress=bar.update,
+        on_total=on_total,
+    )
+    bar.close()
+    counts = doc["splits"]["counts"]
+    typer.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -68,6 +68,9 @@ class TownConfig:
     terrain_slope_m: float = 4.0  # m, amplitude of large-scale slopes over the town
     terrain_bump_m: float = 0.08  # m, amplitude of short bumps (5-15 m wavelength)
     curb_height_m: float = 0.15  # m, sidewalk height above the road
+    # m, fields around the town core on each side (generate_town's extent is size_m + 2 margin_m
+    # square), so that 250 m satellite patches around any drive pose stay inside the world
+    margin_m: float = 150.0
 
 
 @dataclass

@@ -1,0 +1,101 @@
+"""KISS-ICP drift on generated drives, one per town style (issue: synthetic world).
+
+Prints JSON: per style the path length, the end-point drift and the KITTI-style relative
+translation error (mean over all sub-paths of 100 m, in % of their length).
+
+    .venv/bin/python scripts/bench_kiss_icp_synth.py [--frames 400] [--size 400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from sibcl_fg.data.calib import KittiCalib
+from sibcl_fg.data.synthetic.drives import DriveConfig, generate_drives
+from sibcl_fg.data.synthetic.export import moving_cars_at
+from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, simulate_scan
+from sibcl_fg.data.synthetic.scene import SceneCaster
+from sibcl_fg.data.synthetic.town import generate_town
+from sibcl_fg.data.synthetic.world import TOWN_STYLES, TownConfig
+from sibcl_fg.odometry.kiss import KissOdometry
+
+
+def relative_translation_error(T_gt: np.ndarray, T_est: np.ndarray, seg_m: float) -> float:
+    """KITTI-style t_rel: mean ||err|| / seg_m over sub-paths of length seg_m, in %."""
+    steps = np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)
+    dist = np.concatenate([[0.0], np.cumsum(steps)])
+    errs = []
+    for i in range(0, len(T_gt), 5):
+        j = int(np.searchsorted(dist, dist[i] + seg_m))
+        if j >= len(T_gt):
+            break
+        d_gt = np.linalg.inv(T_gt[i]) @ T_gt[j]
+        d_est = np.linalg.inv(T_est[i]) @ T_est[j]
+        e = np.linalg.inv(d_est) @ d_gt
+        errs.append(np.linalg.norm(e[:3, 3]) / seg_m)
+    return float(100 * np.mean(errs)) if errs else float("nan")
+
+
+def run_style(style: str, seed: int, frames: int, size_m: float) -> dict:
+    calib = KittiCalib()
+    town = generate_town(TownConfig(style=style, seed=seed, size_m=size_m))
+    drive = generate_drives(town, 1, DriveConfig(n_frames=frames, seed=seed))[0]
+    caster = SceneCaster(town)
+    rng = np.random.default_rng(seed)
+    odo = KissOdometry()
+    T_velo2imu = calib.T_velo2imu
+
+    def pose_velo_at(t: np.ndarray) -> np.ndarray:
+        return drive.pose_at(t) @ T_velo2imu
+
+    T_est, T_gt = [], []
+    t0 = time.perf_counter()
+    t_odo = 0.0
+    for k, t in enumerate(drive.timestamps_s):
+        scan = simulate_scan(
+            caster,
+            town,
+            pose_velo_at,
+            float(t),
+            LidarConfig(),
+            rng,
+            dynamic_at=lambda tt: moving_cars_at(town, drive, tt, 4.0),
+        )
+        s = time.perf_counter()
+        T_est.append(odo.register(scan.points[:, :3], scan.time_frac))
+        t_odo += time.perf_counter() - s
+        T_gt.append(drive.T_imu2enu[k] @ T_velo2imu)
+    T_gt = np.stack(T_gt)
+    T_gt = np.linalg.inv(T_gt[0]) @ T_gt
+    T_est = np.stack(T_est)
+    steps = np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)
+    length = float(steps.sum())
+    end_err = float(np.linalg.norm(T_est[-1, :3, 3] - T_gt[-1, :3, 3]))
+    return {
+        "frames": frames,
+        "path_m": round(length, 1),
+        "end_drift_m": round(end_err, 3),
+        "end_drift_pct": round(100 * end_err / max(length, 1e-9), 3),
+        "t_rel_100m_pct": round(relative_translation_error(T_gt, T_est, 100.0), 3),
+        "kiss_icp_ms_per_scan": round(1000 * t_odo / frames, 1),
+        "total_s": round(time.perf_counter() - t0, 1),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=400)
+    ap.add_argument("--size", type=float, default=400.0, help="town size (m)")
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--styles", default=",".join(TOWN_STYLES))
+    args = ap.parse_args()
+    out = {s: run_style(s, args.seed, args.frames, args.size) for s in args.styles.split(",")}
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
