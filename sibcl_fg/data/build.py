@@ -1,0 +1,247 @@
+"""The one place where raw pieces (image, calibration, scan, OXTS, satellite crop) become a
+:class:`~sibcl_fg.data.sample.Sample`, shared by the KITTI and Ford loaders.
+
+Chain (frames as in ``docs/CONVENTIONS.md`` and ``data/sample.py``):
+
+1. The image is resized to ``cfg.image_size`` if set (``cv2.resize``; ``Camera.scale`` keeps
+   the pixel-centre convention, which is cv2's).
+2. ``p_cam = T_velo2cam p_velo``; valid points have ``min_depth_m <= z <= max_depth_m``,
+   project inside the (resized) image and, at the TRUE pose, inside the satellite crop with
+   their bilinear neighbours (``SatelliteProjection.valid``: ``uv`` in ``[0, S - 1]``).
+3. ``pose_gt``: the GPS ``(lat, lon)`` in the sample's local frame (scaled Mercator at
+   ``sat.center_latlon``, scale ``cos(lat_ref)``, origin at the crop's reference pixel) and
+   the OXTS yaw; roll and pitch go to ``roll_pitch``. A point then maps to the crop as
+   ``uv = body_to_sat_uv(Ry(pitch) Rx(roll) T_cam2imu p_cam, pose_gt, sat_proj)``.
+4. ``n_points`` of the valid points are drawn without replacement (per-frame seeded); with
+   fewer, all are kept and the rest is padding (repeated valid points, or ``(0, 0, 10)`` m
+   when there are none) with ``points_mask`` False.
+5. ``pose_init = apply_offset(pose_gt, *offset)``, the offset given or drawn by
+   :func:`~sibcl_fg.data.sampling.sample_init_offset` from the frame key.
+
+Tensors are float32, except ``sat_center_latlon`` and ``timestamp``, which are float64
+(float32 would round a KITTI latitude to ~0.4 m and a POSIX time to ~2 minutes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from sibcl_fg.data.oxts import DataError
+from sibcl_fg.data.sample import Sample
+from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, frame_rng, sample_init_offset
+from sibcl_fg.data.satmap import SatCrop
+from sibcl_fg.geometry.camera import Camera
+from sibcl_fg.geometry.map_pose import MapPose
+from sibcl_fg.geometry.pose import Pose, euler_zyx_to_R
+from sibcl_fg.geometry.satellite import SatelliteProjection, body_to_sat_uv
+
+PAD_POINT_CAM = (0.0, 0.0, 10.0)
+"""Padding point (camera frame, m) when a frame has no valid point at all."""
+
+
+@dataclass
+class SampleConfig:
+    """How a sample is assembled."""
+
+    image_size: tuple[int, int] | None = None  # (w, h) px; None keeps the native size
+    n_points: int = 5000  # LiDAR points per sample (paper: 5000)
+    sat_size_px: int = 512  # px, side of the satellite crop (the paper uses 1280)
+    min_depth_m: float = 0.5  # m, camera z of the nearest kept point
+    max_depth_m: float = 120.0  # m, camera z of the farthest kept point
+    init: InitPoseConfig = field(default_factory=InitPoseConfig)
+
+
+def frame_key(ids: dict[str, Any]) -> str:
+    """The key a frame's random draws are seeded from: ``ids["key"]`` (loaders put the split
+    line's ``<date>/<drive>/<frame>.png`` there), else ``k=v`` pairs of ``ids`` sorted by key."""
+    if "key" in ids:
+        return str(ids["key"])
+    return "/".join(f"{k}={ids[k]}" for k in sorted(ids))
+
+
+def _matrix(x: Any, shape: tuple[int, int], name: str, where: str) -> np.ndarray:
+    a = np.asarray(x.detach().cpu() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        raise DataError(f"{where}: {name} must be a finite {shape} matrix, got shape {a.shape}")
+    return a
+
+
+def _chw_float(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) float32 in [0, 1] (numpy does it several times faster)."""
+    chw = np.ascontiguousarray(image.transpose(2, 0, 1)).astype(np.float32)
+    chw *= np.float32(1.0 / 255.0)
+    return torch.from_numpy(chw)
+
+
+def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an (H, W, C) image to ``size = (w, h)`` (area filter when shrinking)."""
+    h0, w0 = image.shape[:2]
+    w, h = int(size[0]), int(size[1])
+    if (w, h) == (w0, h0):
+        return image
+    interp = cv2.INTER_AREA if w < w0 and h < h0 else cv2.INTER_LINEAR
+    return cv2.resize(image, (w, h), interpolation=interp)
+
+
+def valid_point_mask(
+    p_cam: np.ndarray,
+    camera: Camera,
+    T_cam2level: np.ndarray,
+    pose_gt: np.ndarray,
+    proj: SatelliteProjection,
+    min_depth_m: float,
+    max_depth_m: float,
+) -> np.ndarray:
+    """(M,) bool: depth in range, inside the image, inside the satellite crop at ``pose_gt``.
+
+    ``p_cam`` (M, 3) points in the camera frame (computed in its dtype); ``T_cam2level``
+    (4, 4) camera -> levelled IMU frame (``Ry(pitch) Rx(roll) T_cam2imu``); ``pose_gt`` (3,)
+    (east, north, yaw) in the crop's local frame. The tests run cheapest first, each on the
+    survivors of the previous.
+    """
+    z = p_cam[:, 2]
+    idx = np.flatnonzero((z >= min_depth_m) & (z <= max_depth_m))
+    w, h, fx, fy, cx, cy = camera.data.double().tolist()
+    q = p_cam[idx]
+    u = q[:, 0] / q[:, 2] * fx + cx
+    v = q[:, 1] / q[:, 2] * fy + cy
+    keep = (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    idx, q = idx[keep], q[keep]
+    p_level = q @ T_cam2level[:3, :3].T.astype(q.dtype) + T_cam2level[:3, 3].astype(q.dtype)
+    uv = np.asarray(body_to_sat_uv(p_level, np.asarray(pose_gt, np.float64), proj.double()))
+    size = proj.size.double().numpy()
+    inside = np.all((uv >= 0.0) & (uv <= size - 1.0), axis=1)  # = SatelliteProjection.valid
+    out = np.zeros(len(p_cam), dtype=bool)
+    out[idx[inside]] = True
+    return out
+
+
+def build_sample(
+    *,
+    image_rgb: np.ndarray,
+    K: np.ndarray,
+    points_velo: np.ndarray,
+    T_velo2cam: np.ndarray,
+    T_cam2imu: np.ndarray,
+    lat: float,
+    lon: float,
+    roll: float,
+    pitch: float,
+    yaw: float,
+    sat: SatCrop,
+    timestamp: float,
+    ids: dict[str, Any],
+    cfg: SampleConfig,
+    init_offset: tuple[float, float, float] | None = None,
+    rng: np.random.Generator | None = None,
+) -> Sample:
+    """Assemble a :class:`Sample` (see the module docstring for the chain).
+
+    ``image_rgb`` (H, W, 3) uint8 RGB; ``K`` (3, 3) intrinsics of that image; ``points_velo``
+    (M, 4) float32 raw scan (x, y, z, reflectance; (M, 3) also accepted) in the frame that
+    ``T_velo2cam`` (4, 4) maps to the camera; ``T_cam2imu`` (4, 4); ``lat, lon`` (deg) and
+    ``roll, pitch, yaw`` (rad) from the OXTS packet; ``sat`` a crop around the frame;
+    ``timestamp`` POSIX s; ``ids`` copied into the sample (with ``n_valid_points``,
+    ``init_offset`` and ``sat_source`` added). ``init_offset`` = (d_lat_m, d_lon_m,
+    d_yaw_rad), default drawn from ``frame_key(ids)`` and ``cfg.init``. ``rng`` overrides the
+    per-frame seeded point sampling (e.g. a fresh draw per training epoch).
+    """
+    key = frame_key(ids)
+    where = f"frame {key}"
+    img = np.asarray(image_rgb)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise DataError(f"{where}: image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
+    K = _matrix(K, (3, 3), "K", where)
+    T_v2c = _matrix(T_velo2cam, (4, 4), "T_velo2cam", where)
+    T_c2i = _matrix(T_cam2imu, (4, 4), "T_cam2imu", where)
+    pts = np.asarray(points_velo)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise DataError(f"{where}: points must be (M, 4) or (M, 3), got shape {pts.shape}")
+    sat_img = np.asarray(sat.image)
+    if sat_img.ndim != 3 or sat_img.shape[2] != 3 or sat_img.shape[0] != sat_img.shape[1]:
+        raise DataError(
+            f"{where}: satellite crop ({sat.source}) must be (S, S, 3), got {sat_img.shape}"
+        )
+    if cfg.n_points < 1:
+        raise ValueError(f"SampleConfig.n_points must be >= 1, got {cfg.n_points}")
+
+    # 1. image and camera
+    h0, w0 = img.shape[:2]
+    camera = Camera.from_K(torch.as_tensor(K), float(w0), float(h0))
+    if cfg.image_size is not None and tuple(cfg.image_size) != (w0, h0):
+        w, h = (int(v) for v in cfg.image_size)
+        img = resize_image(img, (w, h))
+        camera = camera.scale(torch.tensor([w / w0, h / h0], dtype=camera.dtype))
+
+    # 2-3. points in camera / levelled IMU frames and the true pose
+    # float32 as the scan itself: ~1e-5 m at 120 m, and several times faster than float64
+    xyz = np.ascontiguousarray(pts[:, :3], dtype=np.float32)
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    p_cam = xyz @ T_v2c[:3, :3].T.astype(np.float32) + T_v2c[:3, 3].astype(np.float32)
+    T_c2l = np.eye(4)
+    R_level = np.asarray(euler_zyx_to_R(float(roll), float(pitch), 0.0), np.float64)
+    T_c2l[:3, :3] = R_level @ T_c2i[:3, :3]
+    T_c2l[:3, 3] = R_level @ T_c2i[:3, 3]
+    en = np.asarray(sat.local_frame().to_local(float(lat), float(lon)), np.float64)[:2]
+    pose_gt_np = np.array([en[0], en[1], float(yaw)], np.float64)
+    ok = valid_point_mask(
+        p_cam, camera, T_c2l, pose_gt_np, sat.proj, cfg.min_depth_m, cfg.max_depth_m
+    )
+    valid = np.flatnonzero(ok)
+
+    # 4. sample or pad
+    n = int(cfg.n_points)
+    gen = rng if rng is not None else frame_rng(key, cfg.init.seed, stream=1)
+    mask = np.zeros(n, dtype=bool)
+    if len(valid) >= n:
+        chosen = p_cam[gen.choice(valid, size=n, replace=False)]
+        mask[:] = True
+    elif len(valid) > 0:
+        chosen = np.resize(p_cam[valid], (n, 3))
+        mask[: len(valid)] = True
+    else:
+        chosen = np.tile(np.asarray(PAD_POINT_CAM, np.float32), (n, 1))
+
+    # 5. poses
+    if init_offset is None:
+        init_offset = sample_init_offset(key, cfg.init)
+    d_lat, d_lon, d_yaw = (float(v) for v in init_offset)
+    pose_gt = MapPose(torch.tensor(pose_gt_np, dtype=torch.float64))
+    pose_init = apply_offset(pose_gt, d_lat, d_lon, d_yaw)
+
+    out_ids = dict(ids)
+    out_ids.setdefault("key", key)
+    out_ids["n_valid_points"] = int(len(valid))
+    out_ids["init_offset"] = (d_lat, d_lon, d_yaw)
+    out_ids["sat_source"] = sat.source
+    f32 = torch.float32
+    return Sample(
+        image=_chw_float(img),
+        camera=camera.to(f32),
+        points_cam=torch.from_numpy(chosen).to(f32),
+        points_mask=torch.from_numpy(mask),
+        satellite=_chw_float(sat_img),
+        sat_proj=sat.proj.to(f32),
+        sat_center_latlon=torch.tensor(sat.center_latlon, dtype=torch.float64),
+        T_cam2imu=Pose.from_4x4(torch.from_numpy(T_c2i)).to(f32),
+        roll_pitch=torch.tensor([float(roll), float(pitch)], dtype=f32),
+        pose_gt=pose_gt.to(f32),
+        pose_init=pose_init.to(f32),
+        timestamp=torch.tensor(float(timestamp), dtype=torch.float64),
+        ids=out_ids,
+    )
+
+
+__all__ = [
+    "PAD_POINT_CAM",
+    "SampleConfig",
+    "build_sample",
+    "frame_key",
+    "resize_image",
+    "valid_point_mask",
+]
