@@ -193,19 +193,24 @@ def load_config(
         raise ConfigError(f"{where}{err}") from err
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write text to a temporary file beside `path`, then rename it over `path`."""
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write bytes to a temporary file beside `path`, then rename it over `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write text (UTF-8) to a temporary file beside `path`, then rename it over `path`."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def save_config(cfg: Any, out_dir: str | Path, name: str = "config.yaml") -> Path:

@@ -56,8 +56,6 @@ import datetime as _dt
 import json
 import logging
 import math
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,7 +64,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sibcl_fg.config import atomic_write_text, to_dict
+from sibcl_fg.config import atomic_write_bytes, atomic_write_text, to_dict
 from sibcl_fg.data.calib import KittiCalib, write_kitti_calib
 from sibcl_fg.data.synthetic.oxts_sim import ImuNoise, drive_to_oxts, write_oxts_dir
 from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
@@ -89,21 +87,6 @@ SATMAP_CONVENTION = (
 
 
 # --------------------------------------------------------------------------- small writers
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write bytes to a temporary file beside ``path``, then rename it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 def png_bytes(image: np.ndarray) -> bytes:
     """PNG bytes of an RGB (H, W, 3) uint8 image or a single-channel uint8/uint16 image."""
     img = np.ascontiguousarray(image)

@@ -79,9 +79,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sibcl_fg.config import atomic_write_text
+from sibcl_fg.config import atomic_write_bytes, atomic_write_text
 from sibcl_fg.data.ford import FORD_IMAGE_SIZE, FORD_LOGS
-from sibcl_fg.data.synthetic.export import atomic_write_bytes, moving_cars_at, png_bytes
+from sibcl_fg.data.synthetic.export import moving_cars_at, png_bytes
 from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
 from sibcl_fg.data.synthetic.world import Town
 from sibcl_fg.geometry.geodesy import (
