@@ -109,6 +109,89 @@ def synth(
     typer.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
 
 
+@app.command()
+def train(
+    overrides: list[str] = typer.Argument(
+        None, help="Config overrides key=value, e.g. batch_size=2 optim.lr=1e-4."
+    ),
+    config: Path = typer.Option(
+        None,
+        "--config",
+        "-c",
+        help="Training config YAML (default with --resume: OUT/config.yaml).",
+    ),
+    out: Path = typer.Option(..., "--out", help="Output folder (log, checkpoints, config)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/last.pt."),
+) -> None:
+    """Train SIBCL (Adam, checkpoints, best model on the validation split); runs under torchrun.
+
+    Writes OUT/config.yaml, OUT/log.jsonl (JSON lines), OUT/last.pt and OUT/best.pt.
+    Several processes: python -m torch.distributed.run --nproc_per_node N -m sibcl_fg.cli
+    train ... (DistributedDataParallel; gloo on CPU, nccl on GPU).
+    """
+    import os
+
+    from sibcl_fg.train import load_train_config
+    from sibcl_fg.train import train as run_train
+
+    if config is None:
+        if resume and (out / "config.yaml").is_file():
+            config = out / "config.yaml"
+        else:
+            raise typer.BadParameter("--config is required (except with --resume of a run)")
+    cfg = load_train_config(config, list(overrides or []))
+    summary = run_train(cfg, out, resume=resume)
+    if int(os.environ.get("RANK", "0")) == 0:
+        typer.echo(
+            f"stopped ({summary['stopped']}) at step {summary['step']}; "
+            f"last: {summary['last']}; best: {summary['best']}"
+        )
+
+
+@app.command()
+def evaluate(
+    overrides: list[str] = typer.Argument(
+        None, help="Eval config overrides key=value, e.g. batch_size=4 model.solver.iterations=10."
+    ),
+    data: Path = typer.Option(..., "--data", help="Dataset root (KITTI-CVL layout)."),
+    split: Path = typer.Option(
+        ..., "--split", help="Split file: one frame a line, offsets optional."
+    ),
+    checkpoint: Path = typer.Option(
+        None, "--checkpoint", help="Model checkpoint (default: the bundled sibcl_default.pt)."
+    ),
+    init_seed: int = typer.Option(0, "--init-seed", help="Seed of the sampled initial poses."),
+    init_lateral: float = typer.Option(
+        None, "--init-lateral", help="Half-width of the sampled lateral prior offset (m; 10)."
+    ),
+    init_longitudinal: float = typer.Option(
+        None, "--init-longitudinal", help="Half-width of the longitudinal offset (m; 10)."
+    ),
+    init_yaw: float = typer.Option(
+        None, "--init-yaw", help="Half-width of the sampled yaw offset (deg; 30)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Output folder (metrics.json, per_frame.csv)."),
+) -> None:
+    """Evaluate a model on a split: DIR/metrics.json, DIR/per_frame.csv, the Table I row.
+
+    Split lines with three offsets use them; lines without get initial poses drawn with
+    --init-seed. Under torchrun the frames are sharded across the processes.
+    """
+    from sibcl_fg.evaluate import evaluate as run_evaluate
+
+    run_evaluate(
+        data,
+        split,
+        checkpoint,
+        init_seed,
+        out,
+        overrides=list(overrides or []),
+        init_lateral_m=init_lateral,
+        init_longitudinal_m=init_longitudinal,
+        init_yaw_deg=init_yaw,
+    )
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -61,6 +61,13 @@ def test_int_accepted_for_float():
     assert from_dict(Inner, {"damping": 1}).damping == 1.0
 
 
+def test_exponent_without_dot_is_a_float():
+    # YAML 1.1 parses `2e-4` as a string; the override must still work
+    assert load_config(Outer, None, ["inner.damping=2e-4"]).inner.damping == 2e-4
+    with pytest.raises(ConfigError, match="inner.damping"):
+        load_config(Outer, None, ["inner.damping=fast"])
+
+
 def test_overrides_parse_yaml_scalars():
     assert parse_overrides(["inner.iterations=3", "levels=[4, 1]", "name=abc"]) == {
         "inner": {"iterations": 3},

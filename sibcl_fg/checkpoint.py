@@ -1,0 +1,302 @@
+"""Training checkpoints: plain data written atomically, read with ``weights_only=True`` only.
+
+A checkpoint is one ``torch.save`` file holding a dict of plain data (tensors, numbers,
+strings, lists, dicts, None), so that ``torch.load(path, weights_only=True)`` reads it and a
+checkpoint can never run code when it is loaded::
+
+    {"format": "sibcl_fg.checkpoint/1",
+     "model": state_dict,                 # tensors, the model's own key names (no "module.")
+     "model_config": {...},               # ModelConfig as a plain dict (to_dict)
+     "optimizer": optimizer state dict or None,
+     "epoch": int,                        # epoch being trained when saved
+     "batch_in_epoch": int,               # batches of that epoch already done (resume)
+     "step": int,                         # optimizer steps done
+     "best_val": float or None,           # best validation score so far (lower is better)
+     "train_config": {...} or None,       # the resolved TrainConfig as a plain dict
+     "rng": {...} or None,                # RNG states (see rng_state), one per rank
+     "world_size": int, "batch_size": int,
+     "extra": {...}}                      # anything else plain (package version, time)
+
+:func:`save_checkpoint` writes to a temporary file beside the target and renames it over the
+target (a crash mid-write leaves the previous checkpoint intact). :func:`load_checkpoint` raises
+:class:`CheckpointError` naming the file when it is missing, unreadable, not loadable with
+``weights_only=True`` or not of this format. :func:`load_state_checked` loads a state dict into
+a model and raises :class:`CheckpointError` listing the missing, unexpected and mismatched
+keys (with shapes) and the model config keys that differ from the checkpoint's.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sibcl_fg.config import to_dict
+
+FORMAT = "sibcl_fg.checkpoint/1"
+"""The ``format`` tag of a checkpoint dict."""
+
+
+class CheckpointError(ValueError):
+    """A file that is not a checkpoint, or a checkpoint that does not fit the model."""
+
+
+# --------------------------------------------------------------------------- RNG states
+def rng_state() -> dict[str, Any]:
+    """The RNG states of torch (CPU and CUDA), numpy's legacy global RNG and ``random``, as
+    plain data (tensors, ints, lists) loadable with ``weights_only=True``."""
+    np_state = np.random.get_state()  # noqa: NPY002 - the global RNG libraries draw from
+    py_state = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "name": str(np_state[0]),
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": [int(py_state[0]), [int(v) for v in py_state[1]], py_state[2]],
+        "cuda": None,
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = [s.cpu() for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def set_rng_state(state: Mapping[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(state["torch"].cpu().to(torch.uint8))
+    n = state["numpy"]
+    keys = n["keys"].cpu().numpy().astype(np.uint32)
+    np.random.set_state(  # noqa: NPY002
+        (n["name"], keys, int(n["pos"]), int(n["has_gauss"]), float(n["cached_gaussian"]))
+    )
+    py = state["python"]
+    random.setstate((int(py[0]), tuple(int(v) for v in py[1]), py[2]))
+    cuda = state.get("cuda")
+    if cuda and torch.cuda.is_available():
+        n_dev = torch.cuda.device_count()
+        torch.cuda.set_rng_state_all([s.to(torch.uint8) for s in cuda[:n_dev]])
+
+
+# --------------------------------------------------------------------------- save / load
+def _plain(value: Any) -> Any:
+    """Config objects -> plain dicts (paths as strings, tuples as lists)."""
+    return None if value is None else to_dict(value)
+
+
+def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    """The module inside a DistributedDataParallel / DataParallel wrapper."""
+    return getattr(model, "module", model)
+
+
+def save_checkpoint(
+    path: str | Path,
+    model: torch.nn.Module | Mapping[str, torch.Tensor],
+    model_config: Any,
+    *,
+    optimizer: torch.optim.Optimizer | Mapping[str, Any] | None = None,
+    epoch: int = 0,
+    step: int = 0,
+    batch_in_epoch: int = 0,
+    best_val: float | None = None,
+    train_config: Any = None,
+    rng: Any = None,
+    world_size: int = 1,
+    batch_size: int | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint dict (see the module docstring) atomically: temp file + rename."""
+    from sibcl_fg import __version__
+
+    path = Path(path)
+    if isinstance(model, torch.nn.Module):
+        state = _unwrap(model).state_dict()
+    else:
+        state = dict(model)
+    opt_state = optimizer.state_dict() if hasattr(optimizer, "state_dict") else optimizer
+    ckpt = {
+        "format": FORMAT,
+        "model": {k: v.detach().cpu() for k, v in state.items()},
+        "model_config": _plain(model_config),
+        "optimizer": opt_state,
+        "epoch": int(epoch),
+        "batch_in_epoch": int(batch_in_epoch),
+        "step": int(step),
+        "best_val": None if best_val is None else float(best_val),
+        "train_config": _plain(train_config),
+        "rng": rng,
+        "world_size": int(world_size),
+        "batch_size": None if batch_size is None else int(batch_size),
+        "extra": {"package_version": __version__, **dict(extra or {})},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
+    """Read a checkpoint with ``torch.load(..., weights_only=True)`` (never runs code).
+
+    Raises :class:`CheckpointError` naming the file when it is missing, cannot be unpickled
+    with ``weights_only=True`` (not a torch file, or one holding code / arbitrary objects), or
+    is not a dict with ``format == "sibcl_fg.checkpoint/1"``, a ``model`` state dict and a
+    ``model_config`` mapping.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # every failure means "not a checkpoint"
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(
+            f"{path}: not a sibcl_fg checkpoint (torch.load with weights_only=True failed: "
+            f"{type(err).__name__}: {first[:300]})"
+        ) from err
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(
+            f"{path}: not a sibcl_fg checkpoint (expected a dict with format {FORMAT!r}, "
+            f"got {got!r})"
+        )
+    if not isinstance(ckpt.get("model"), Mapping) or not all(
+        isinstance(v, torch.Tensor) for v in ckpt["model"].values()
+    ):
+        raise CheckpointError(f"{path}: checkpoint has no model state dict of tensors")
+    if not isinstance(ckpt.get("model_config"), Mapping):
+        raise CheckpointError(f"{path}: checkpoint has no model_config mapping")
+    return ckpt
+
+
+def config_differences(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two plain config dicts: ``"key: a != b"``."""
+    a, b = _plain(a), _plain(b)
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        out = []
+        for key in sorted(set(a) | set(b), key=str):
+            name = f"{prefix}.{key}" if prefix else str(key)
+            if key not in a:
+                out.append(f"{name}: missing in the checkpoint, {b[key]!r} requested")
+            elif key not in b:
+                out.append(f"{name}: {a[key]!r} in the checkpoint, unknown to the config")
+            else:
+                out.extend(config_differences(a[key], b[key], name))
+        return out
+    if a != b:
+        return [f"{prefix or '<root>'}: {a!r} in the checkpoint != {b!r} requested"]
+    return []
+
+
+def state_dict_mismatches(
+    model: torch.nn.Module, state: Mapping[str, torch.Tensor]
+) -> dict[str, list[str]]:
+    """``{"missing": [...], "unexpected": [...], "shape": ["key: ckpt (..) != model (..)"]}``."""
+    own = _unwrap(model).state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shape = [
+        f"{k}: {tuple(state[k].shape)} in the checkpoint != {tuple(own[k].shape)} in the model"
+        for k in sorted(set(own) & set(state))
+        if tuple(own[k].shape) != tuple(state[k].shape)
+    ]
+    return {"missing": missing, "unexpected": unexpected, "shape": shape}
+
+
+def _listing(title: str, items: list[str], limit: int = 20) -> str:
+    more = f"\n    ... and {len(items) - limit} more" if len(items) > limit else ""
+    return f"\n  {title} ({len(items)}):\n    " + "\n    ".join(items[:limit]) + more
+
+
+def load_state_checked(
+    model: torch.nn.Module,
+    ckpt: Mapping[str, Any],
+    requested_config: Any = None,
+    source: str | Path = "checkpoint",
+) -> list[str]:
+    """Load ``ckpt["model"]`` into ``model`` strictly.
+
+    Raises :class:`CheckpointError` naming ``source`` and listing the missing and unexpected
+    keys, the shape mismatches and the model config keys that differ between the checkpoint
+    and ``requested_config`` when the state dict does not fit. Returns the config differences
+    (an empty list when the configs agree); differences that leave the state dict fitting (e.g.
+    solver iterations) are allowed.
+    """
+    diffs = []
+    if requested_config is not None:
+        diffs = config_differences(ckpt.get("model_config", {}), requested_config)
+    bad = state_dict_mismatches(model, ckpt["model"])
+    if any(bad.values()):
+        msg = f"{source}: the checkpoint's model does not fit the requested model config"
+        if diffs:
+            msg += _listing("model config keys that differ", diffs)
+        if bad["shape"]:
+            msg += _listing("tensors of another shape", bad["shape"])
+        if bad["missing"]:
+            msg += _listing("keys the model needs but the checkpoint lacks", bad["missing"])
+        if bad["unexpected"]:
+            msg += _listing("keys in the checkpoint the model does not have", bad["unexpected"])
+        raise CheckpointError(msg)
+    _unwrap(model).load_state_dict(ckpt["model"], strict=True)
+    return diffs
+
+
+def model_from_checkpoint(
+    path: str | Path,
+    model_config: Any = None,
+    map_location: Any = "cpu",
+    factory: Any = None,
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """``(model, checkpoint)``: the model built from ``model_config`` (a ``ModelConfig``; by
+    default the checkpoint's own ``model_config``) by ``factory`` (default
+    ``sibcl_fg.models.SIBCLModel``) with the checkpoint's weights loaded strictly.
+
+    Raises :class:`CheckpointError` for a file that is not a checkpoint, a ``model_config``
+    stored in it that the current ``ModelConfig`` does not accept, or weights that do not fit.
+    """
+    from sibcl_fg.config import ConfigError, from_dict
+
+    ckpt = load_checkpoint(path, map_location=map_location)
+    if factory is None or model_config is None:
+        from sibcl_fg.models import ModelConfig, SIBCLModel
+
+        factory = factory or SIBCLModel
+        if model_config is None:
+            try:
+                model_config = from_dict(ModelConfig, ckpt["model_config"], prefix="model")
+            except (ConfigError, TypeError) as err:
+                raise CheckpointError(
+                    f"{path}: the checkpoint's model_config does not fit this version's "
+                    f"ModelConfig: {err}"
+                ) from err
+    model = factory(model_config)
+    load_state_checked(model, ckpt, model_config, source=path)
+    return model, ckpt
+
+
+__all__ = [
+    "model_from_checkpoint",
+    "FORMAT",
+    "CheckpointError",
+    "config_differences",
+    "load_checkpoint",
+    "load_state_checked",
+    "rng_state",
+    "save_checkpoint",
+    "set_rng_state",
+    "state_dict_mismatches",
+]

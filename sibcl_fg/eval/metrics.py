@@ -1,0 +1,243 @@
+"""The paper's localization metrics (SIBCL, Table I) from per-frame error arrays.
+
+Inputs are per-frame errors: ``lateral`` and ``longitudinal`` in metres (the components of the
+camera position error along the true camera's right and forward axes on the ground plane) and
+``yaw`` in degrees (wrapped heading difference). Signs do not matter: every statistic is taken
+on the absolute values. A non-finite error (a frame whose estimate is NaN) counts as an
+infinitely large error: it lowers the recalls and pushes the median up, it is never dropped.
+
+* :func:`axis_stats`: median, mean, 90th percentile and recalls (percent of frames whose
+  error is at most each threshold) of one axis.
+* :func:`metrics_dict`: the ``metrics.json`` document of ``sibcl-fg evaluate``, in the issue's
+  exact shape (``n_frames``, ``n_failed``, ``lateral``, ``longitudinal``, ``yaw``,
+  ``runtime_ms``) plus extras under other top-level keys (``p90``, ``mean``, ``initial``,
+  ``improvement_p90``).
+* :func:`table_row`, :func:`table_header`: the paper's Table I row as Markdown text;
+  :func:`print_table`: the same as a rich table on the console.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+POSITION_THRESHOLDS_M: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
+"""Recall thresholds of the lateral and longitudinal errors (m), as in Table I."""
+YAW_THRESHOLDS_DEG: tuple[float, ...] = (1.0, 2.0, 4.0)
+"""Recall thresholds of the yaw error (deg), as in Table I."""
+AXES: tuple[str, ...] = ("lateral", "longitudinal", "yaw")
+
+
+def threshold_key(t: float) -> str:
+    """The JSON key of a threshold: ``0.25 -> "0.25"``, ``1.0 -> "1"``."""
+    return f"{float(t):g}"
+
+
+def _abs_errors(values: Any) -> np.ndarray:
+    """|values| as float64 (N,), NaN -> +inf (a failed estimate is never within a threshold)."""
+    a = np.abs(np.asarray(values, dtype=np.float64).reshape(-1))
+    a[np.isnan(a)] = np.inf
+    return a
+
+
+def _num(x: float) -> float | None:
+    """A JSON-safe number: finite floats stay, NaN / inf become None."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def recall(errors: Any, threshold: float) -> float:
+    """Percent of frames whose |error| <= threshold (0 for no frames)."""
+    a = _abs_errors(errors)
+    if a.size == 0:
+        return 0.0
+    return float(100.0 * np.count_nonzero(a <= threshold) / a.size)
+
+
+def axis_stats(errors: Any, thresholds: Sequence[float]) -> dict[str, Any]:
+    """``{"median", "mean", "p90", "max", "recall": {key: %}}`` of |errors| (None when empty or
+    infinite)."""
+    a = _abs_errors(errors)
+    if a.size == 0:
+        nan = float("nan")
+        med = mean = p90 = mx = nan
+    else:
+        med = float(np.median(a))
+        # interpolation between an infinite and a finite error is undefined: take the next
+        # order statistic then
+        method = "linear" if np.all(np.isfinite(a)) else "higher"
+        p90 = float(np.percentile(a, 90.0, method=method))
+        mean = float(np.mean(a))
+        mx = float(np.max(a))
+    return {
+        "median": _num(med),
+        "mean": _num(mean),
+        "p90": _num(p90),
+        "max": _num(mx),
+        "recall": {threshold_key(t): recall(a, t) for t in thresholds},
+    }
+
+
+def _thresholds(axis: str) -> tuple[float, ...]:
+    return YAW_THRESHOLDS_DEG if axis == "yaw" else POSITION_THRESHOLDS_M
+
+
+def _issue_shape(stats: Mapping[str, Any]) -> dict[str, Any]:
+    return {"median": stats["median"], "recall": dict(stats["recall"])}
+
+
+def metrics_dict(
+    lateral: Any,
+    longitudinal: Any,
+    yaw_deg: Any,
+    failed: Any = None,
+    gafe_ms: Any = None,
+    lm_ms: Any = None,
+    init_lateral: Any = None,
+    init_longitudinal: Any = None,
+    init_yaw_deg: Any = None,
+) -> dict[str, Any]:
+    """The ``metrics.json`` document from per-frame arrays.
+
+    ``lateral``, ``longitudinal`` (m) and ``yaw_deg`` (deg) are the final errors, one per frame
+    (signed or not); ``failed`` (bool per frame) counts ``n_failed`` (failed frames stay in the
+    statistics with whatever pose the solver returned); ``gafe_ms`` / ``lm_ms`` are per-frame
+    run times, averaged into ``runtime_ms`` (None when not given); ``init_*`` are the errors of
+    the initial poses, summarised under ``initial`` with ``improvement_p90`` = initial p90 /
+    final p90 per axis (the issue's goal: >= 3 on every axis).
+
+    Shape (the issue's keys first, then the extras)::
+
+        {"n_frames": int, "n_failed": int,
+         "lateral": {"median": m, "recall": {"0.25": %, "0.5": %, "1": %, "2": %}},
+         "longitudinal": {same}, "yaw": {"median": deg, "recall": {"1": %, "2": %, "4": %}},
+         "runtime_ms": {"gafe": ms, "lm": ms},
+         "p90": {"lateral": m, "longitudinal": m, "yaw": deg}, "mean": {...}, "max": {...},
+         "initial": {"lateral": {"median", "p90", "recall"}, ...}, "improvement_p90": {...}}
+    """
+    final = {"lateral": lateral, "longitudinal": longitudinal, "yaw": yaw_deg}
+    sizes = {k: _abs_errors(v).size for k, v in final.items()}
+    n = sizes["lateral"]
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"per-frame arrays differ in length: {sizes}")
+    if failed is None:
+        n_failed = 0
+    else:
+        f = np.asarray(failed, dtype=bool).reshape(-1)
+        if f.size != n:
+            raise ValueError(f"failed has {f.size} entries for {n} frames")
+        n_failed = int(np.count_nonzero(f))
+    stats = {axis: axis_stats(final[axis], _thresholds(axis)) for axis in AXES}
+
+    def _mean_ms(x: Any) -> float | None:
+        if x is None:
+            return None
+        a = np.asarray(x, dtype=np.float64).reshape(-1)
+        a = a[np.isfinite(a)]
+        return _num(a.mean()) if a.size else None
+
+    out: dict[str, Any] = {
+        "n_frames": int(n),
+        "n_failed": n_failed,
+        "lateral": _issue_shape(stats["lateral"]),
+        "longitudinal": _issue_shape(stats["longitudinal"]),
+        "yaw": _issue_shape(stats["yaw"]),
+        "runtime_ms": {"gafe": _mean_ms(gafe_ms), "lm": _mean_ms(lm_ms)},
+        "p90": {axis: stats[axis]["p90"] for axis in AXES},
+        "mean": {axis: stats[axis]["mean"] for axis in AXES},
+        "max": {axis: stats[axis]["max"] for axis in AXES},
+    }
+    initial = {"lateral": init_lateral, "longitudinal": init_longitudinal, "yaw": init_yaw_deg}
+    if all(v is not None for v in initial.values()):
+        init_stats = {axis: axis_stats(initial[axis], _thresholds(axis)) for axis in AXES}
+        for axis, s in init_stats.items():
+            if len(_abs_errors(initial[axis])) != n:
+                raise ValueError(f"init_{axis} has {len(_abs_errors(initial[axis]))} entries "
+                                 f"for {n} frames")  # fmt: skip
+            del s["max"]
+        out["initial"] = init_stats
+        ratio = {}
+        for axis in AXES:
+            p_init, p_final = init_stats[axis]["p90"], stats[axis]["p90"]
+            ok = p_init is not None and p_final is not None and p_final > 0
+            ratio[axis] = _num(p_init / p_final) if ok else None
+        out["improvement_p90"] = ratio
+    return out
+
+
+# --------------------------------------------------------------------------- Table I
+TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
+    *[("lateral", c) for c in ("median", "0.25", "0.5", "1", "2")],
+    *[("longitudinal", c) for c in ("median", "0.25", "0.5", "1", "2")],
+    *[("yaw", c) for c in ("median", "1", "2", "4")],
+)
+"""Table I columns in order: (axis, "median" or a recall threshold key)."""
+
+
+def _column_label(axis: str, col: str) -> str:
+    short = {"lateral": "lat", "longitudinal": "lon", "yaw": "yaw"}[axis]
+    if col == "median":
+        return f"{short} med ({'deg' if axis == 'yaw' else 'm'})"
+    return f"{short} R@{col}{'deg' if axis == 'yaw' else 'm'} (%)"
+
+
+def table_cells(metrics: Mapping[str, Any]) -> list[str]:
+    """The Table I numbers of one ``metrics_dict`` as strings (median 2 decimals, recall %)."""
+    cells = []
+    for axis, col in TABLE_COLUMNS:
+        if col == "median":
+            v = metrics[axis]["median"]
+            cells.append("n/a" if v is None else f"{v:.2f}")
+        else:
+            cells.append(f"{metrics[axis]['recall'][col]:.2f}")
+    return cells
+
+
+def table_header() -> str:
+    """The Markdown header (and separator) of :func:`table_row`."""
+    labels = ["method", *(_column_label(a, c) for a, c in TABLE_COLUMNS)]
+    return "| " + " | ".join(labels) + " |\n|" + "---|" * len(labels)
+
+
+def table_row(metrics: Mapping[str, Any], name: str = "SIBCL (ours)") -> str:
+    """The paper's Table I row as a Markdown table row: lateral median / R@0.25 / R@0.5 /
+    R@1 / R@2, longitudinal the same, yaw median / R@1 / R@2 / R@4 (m, deg, %)."""
+    return "| " + " | ".join([name, *table_cells(metrics)]) + " |"
+
+
+def print_table(rows: Mapping[str, Mapping[str, Any]], title: str = "Table I", console=None):
+    """Print ``{name: metrics_dict}`` as a rich table (returns the rich Table)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("method")
+    for axis, col in TABLE_COLUMNS:
+        table.add_column(_column_label(axis, col), justify="right")
+    for name, m in rows.items():
+        table.add_row(name, *table_cells(m))
+    if console is None:
+        console = Console()
+        if not console.is_terminal:  # a log file or a pipe: do not squeeze the 15 columns
+            console = Console(width=max(console.width, 170))
+    console.print(table)
+    return table
+
+
+__all__ = [
+    "AXES",
+    "POSITION_THRESHOLDS_M",
+    "TABLE_COLUMNS",
+    "YAW_THRESHOLDS_DEG",
+    "axis_stats",
+    "metrics_dict",
+    "print_table",
+    "recall",
+    "table_cells",
+    "table_header",
+    "table_row",
+    "threshold_key",
+]

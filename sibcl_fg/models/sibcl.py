@@ -1,0 +1,249 @@
+"""The SIBCL single-frame localizer (paper Sec. III): GaFE + LM refinement (RPRB) + PAB.
+
+``SIBCLModel.forward(batch)``:
+
+1. GaFE on the ground image and on the satellite crop (one network for both views when
+   ``shared_weights``, the paper's choice; two otherwise): per level ``(features, attention)``.
+   A satellite crop whose side is not a multiple of the coarsest stride is first padded (right
+   and bottom, replicate) to one, so that the solver's crop-to-level mapping is exact; the
+   padded side is ``pred["sat_size_px"]``.
+2. Points: the sample's LiDAR points (``points == "lidar"``) or, for the flat-ground ablation
+   (HighlyAccurate's assumption), points back-projected from ground pixels below the horizon
+   onto a plane :data:`FLAT_GROUND_HEIGHT_M` below the camera (:func:`flat_ground_points`),
+   which replace ``points_cam`` and ``points_mask``.
+3. The points are projected into the ground image (``Camera.project``); ground features and
+   attention are sampled there, per level, bilinearly (``grid_sample`` with
+   ``align_corners=True`` on ``uv_l = (uv + 0.5) / s - 0.5``, pixel (0, 0) centred at
+   uv (0, 0)). They are fixed across the LM iterations.
+4. ``LMSolver`` (``sibcl_fg.solver.lm``) refines ``pose_init`` coarse to fine.
+
+``SIBCLModel.loss(batch, pred)``: L = L_RPRB(P_pre) + beta * L_PAB (``losses.py``), L_RPRB
+averaged over the poses at the end of each level, L_PAB on the finest level over the points
+valid at both P_init and P_gt, beta from L_RPRB(P_init); the batch mean is returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sibcl_fg.config import ConfigError
+from sibcl_fg.data.sample import Sample
+from sibcl_fg.geometry.camera import Camera
+from sibcl_fg.solver.lm import LevelInput, LMSolver, SolverConfig
+
+from .gafe import GaFE, check_levels, sample_image_points
+from .losses import RPRB_ROBUST_PX, pab_beta, pab_loss, point_costs, reprojection_loss
+
+FLAT_GROUND_HEIGHT_M = 1.65
+"""m: camera height above the ground plane of the flat-ground ablation (HighlyAccurate)."""
+FLAT_GROUND_MAX_DEPTH_M = 40.0
+"""m: farthest camera depth of a flat-ground point (rows closer to the horizon are skipped)."""
+FLAT_GROUND_SEED = 0
+"""Seed of the flat-ground pixel draw: the same pixels every batch (deterministic)."""
+
+ENCODERS = ("light", "vgg16", "vgg19")
+POINT_SOURCES = ("lidar", "flat_ground")
+
+
+@dataclass
+class ModelConfig:
+    """The SIBCL model (GaFE, points, solver and loss)."""
+
+    encoder: str = "light"  # "vgg16" | "vgg19" (torchvision state-dict layout) | "light"
+    pretrained: str | None = None  # path to a local torchvision VGG state dict (.pth)
+    strides: tuple[int, ...] = (16, 4, 1)  # px, output levels coarse to fine
+    channels: tuple[int, ...] = (128, 128, 32)
+    shared_weights: bool = True  # one GaFE for both views (paper); False = ablation
+    points: str = "lidar"  # "lidar" | "flat_ground" (plane 1.65 m below the camera)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    pab: bool = True  # the pose-aware branch loss
+    pab_alpha: float = 10.0
+    beta_low: float = 10.0  # px, mean reprojection distance at the prior: below -> beta = 0
+    beta_high: float = 50.0  # cap of beta
+    loss_clamp: float = 50.0  # px, clamp of the robust reprojection distance
+
+    def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"encoder: expected one of {list(ENCODERS)}, got {self.encoder!r}")
+        if self.points not in POINT_SOURCES:
+            raise ConfigError(f"points: expected one of {list(POINT_SOURCES)}, got {self.points!r}")
+        if self.pretrained is not None and self.encoder == "light":
+            raise ConfigError("pretrained: VGG weights need encoder vgg16 or vgg19, not 'light'")
+        self.strides = tuple(int(s) for s in self.strides)
+        self.channels = tuple(int(c) for c in self.channels)
+        try:
+            check_levels(self.strides, self.channels)
+        except ValueError as err:
+            raise ConfigError(f"strides/channels: {err}") from err
+        if not self.beta_low <= self.beta_high:
+            raise ConfigError(f"beta_low ({self.beta_low}) must be <= beta_high ({self.beta_high})")
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters of ``module`` (only those with ``requires_grad`` if asked)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+def flat_ground_points(
+    camera: Camera,
+    n: int,
+    height_m: float = FLAT_GROUND_HEIGHT_M,
+    max_depth_m: float = FLAT_GROUND_MAX_DEPTH_M,
+    seed: int = FLAT_GROUND_SEED,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` points a batch element on the plane ``y = height_m`` of the camera frame (y down).
+
+    Pixels are drawn uniformly (a fixed ``seed``: the same pixels for the same image sizes)
+    among the rows below the horizon whose ground depth ``z = height_m fy / (v - cy)`` is at
+    most ``max_depth_m``, then back-projected. Returns ``points_cam`` ``(B, n, 3)`` and the
+    mask ``(B, n)`` (all False when the image has no such row).
+    """
+    data = camera.data
+    B = data.shape[0]
+    w, h, _, fy, _, cy = data.unbind(-1)
+    gen = torch.Generator().manual_seed(int(seed))
+    r = torch.rand(B, n, 2, generator=gen, dtype=torch.float64).to(data.device, data.dtype)
+    v_min = cy + height_m * fy / max_depth_m  # (B,)
+    v_max = h - 0.5
+    u = -0.5 + r[..., 0] * w[:, None]
+    v = v_min[:, None] + r[..., 1] * (v_max - v_min).clamp(min=0.0)[:, None]
+    depth = height_m * fy[:, None] / (v - cy[:, None]).clamp(min=1e-6)
+    uv = torch.stack([u, v], -1)
+    pts = camera.unproject(uv, depth)
+    ok = (v_max > v_min)[:, None].expand(B, n)
+    return pts, ok.clone()
+
+
+def _sync(t: torch.Tensor) -> None:
+    if t.is_cuda:
+        torch.cuda.synchronize(t.device)
+
+
+class SIBCLModel(nn.Module):
+    """GaFE (shared or separate) + LMSolver; see the module docstring."""
+
+    def __init__(self, cfg: ModelConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or ModelConfig()
+        self.gafe = GaFE.from_config(cfg)
+        self.gafe_sat = None if cfg.shared_weights else GaFE.from_config(cfg)
+        self.solver = LMSolver(cfg.solver, n_levels=len(cfg.strides))
+
+    # ------------------------------------------------------------------ helpers
+    def count_parameters(self, trainable_only: bool = False) -> int:
+        return count_parameters(self, trainable_only)
+
+    def points(self, batch: Sample) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(points_cam, points_mask, points_level)`` the model uses for ``batch``."""
+        if self.cfg.points == "flat_ground":
+            n = batch.points_cam.shape[-2]
+            pts, mask = flat_ground_points(batch.camera, n)
+            batch = dataclasses.replace(batch, points_cam=pts, points_mask=mask)
+        return batch.points_cam, batch.points_mask.bool(), batch.points_level()
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, batch: Sample) -> dict[str, Any]:
+        image, sat = batch.image, batch.satellite
+        t0 = time.perf_counter()
+        # the solver maps crop pixels to level pixels as (uv + 0.5) * Ws / S - 0.5, exact for
+        # GaFE (stride s: (uv + 0.5) / s - 0.5) only when S is a multiple of the coarsest
+        # stride: pad the crop on the right and bottom (pixel coordinates are unchanged)
+        pad = (-int(sat.shape[-1])) % max(self.cfg.strides)
+        if pad:
+            sat = F.pad(sat, (0, pad, 0, pad), mode="replicate")
+        grd_levels = self.gafe(image)
+        sat_levels = (self.gafe_sat or self.gafe)(sat)
+        _sync(sat_levels[-1][0])
+        t1 = time.perf_counter()
+
+        points_cam, mask, points_level = self.points(batch)
+        uv, in_image = batch.camera.project(points_cam)
+        grd_valid = in_image & mask
+        levels = []
+        for (f_g, a_g), (f_s, a_s), s in zip(grd_levels, sat_levels, self.cfg.strides, strict=True):
+            f = sample_image_points(f_g, uv, s)
+            a = sample_image_points(a_g, uv, s)[..., 0]
+            levels.append(LevelInput(F_sat=f_s, A_sat=a_s, f_grd=f, a_grd=a, grd_valid=grd_valid))
+
+        S = int(sat.shape[-1])
+        t2 = time.perf_counter()
+        res = self.solver(points_level, mask, batch.sat_proj, S, batch.pose_init.data, levels)
+        _sync(res.pose)
+        t3 = time.perf_counter()
+        return {
+            "pose": res.pose,
+            "failed": res.failed,
+            "covariance": res.covariance,
+            "iterates": res.iterates,
+            "level_poses": res.level_poses,
+            "solver": res,
+            "features": {"sat": sat_levels, "grd": grd_levels},
+            "levels": levels,
+            "points_level": points_level,
+            "points_mask": mask,
+            "sat_size_px": S,
+            "timing": {"gafe_ms": (t1 - t0) * 1e3, "lm_ms": (t3 - t2) * 1e3},
+        }
+
+    @torch.no_grad()
+    def predict(self, batch: Sample) -> dict[str, Any]:
+        """``forward`` without autograd (the train/eval mode is left as it is)."""
+        return self.forward(batch)
+
+    # ------------------------------------------------------------------ loss
+    def loss(self, batch: Sample, pred: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """``{"total", "rprb", "pab", "beta", "rprb_init"}``: batch means (``total``
+        differentiable); elements whose loss is not finite are left out of ``total``."""
+        cfg = self.cfg
+        pts, mask = pred["points_level"], pred["points_mask"]
+        proj = batch.sat_proj
+        gt = batch.pose_gt.data.to(pts.dtype)
+        init = batch.pose_init.data.to(pts.dtype)
+
+        def rprb(pose: torch.Tensor) -> torch.Tensor:
+            return reprojection_loss(pts, proj, pose, gt, RPRB_ROBUST_PX, cfg.loss_clamp, mask)
+
+        level_poses = pred["level_poses"] or [pred["pose"]]
+        l_rprb = torch.stack([rprb(p) for p in level_poses]).mean(0)
+        l_init = rprb(init).detach()
+        beta = pab_beta(l_init, cfg.beta_low, cfg.beta_high)
+        if cfg.pab:
+            level = pred["levels"][-1]
+            S = int(pred.get("sat_size_px", batch.satellite.shape[-1]))
+            args = (proj, S, cfg.solver.robust, cfg.solver.robust_scale)
+            c_init, v_init = point_costs(level, pts, init, *args)
+            c_gt, v_gt = point_costs(level, pts, gt, *args)
+            common = v_init & v_gt & mask
+            zero = torch.zeros_like(c_init)
+            dis_init = torch.where(common, c_init, zero).sum(-1)
+            dis_gt = torch.where(common, c_gt, zero).sum(-1)
+            l_pab = pab_loss(dis_init, dis_gt, cfg.pab_alpha)
+            l_pab = torch.where(common.any(-1), l_pab, torch.zeros_like(l_pab))
+        else:
+            l_pab = torch.zeros_like(l_rprb)
+        per = l_rprb + beta * l_pab
+        ok = torch.isfinite(per)
+        total = torch.where(ok, per, torch.zeros_like(per)).sum() / ok.sum().clamp(min=1)
+        return {
+            "total": total,
+            "rprb": l_rprb.detach().mean(),
+            "pab": l_pab.detach().mean(),
+            "beta": beta.mean(),
+            "rprb_init": l_init.mean(),
+        }
+
+
+__all__ = [
+    "FLAT_GROUND_HEIGHT_M",
+    "ModelConfig",
+    "SIBCLModel",
+    "count_parameters",
+    "flat_ground_points",
+]

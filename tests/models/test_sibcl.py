@@ -1,0 +1,239 @@
+"""SIBCLModel end to end: outputs, points, failure handling, and overfitting a few samples."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from sibcl_fg.config import ConfigError, from_dict
+from sibcl_fg.data.sample import Sample, collate_samples
+from sibcl_fg.geometry.camera import Camera
+from sibcl_fg.geometry.map_pose import MapPose, pose_errors
+from sibcl_fg.geometry.pose import Pose
+from sibcl_fg.geometry.satellite import SatelliteProjection
+from sibcl_fg.models import GaFE, ModelConfig, SIBCLModel, count_parameters
+from sibcl_fg.models.sibcl import FLAT_GROUND_HEIGHT_M, flat_ground_points
+from sibcl_fg.solver.lm import SolverConfig
+
+R_CAM2IMU = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # camera (x right, y down, z fwd)
+SMALL = {"channels": (16, 16, 8), "solver": SolverConfig(iterations=5)}
+
+
+def make_sample(
+    H: int = 48, W: int = 160, S: int = 64, N: int = 200, n_valid: int | None = None, seed: int = 0
+) -> Sample:
+    """A hand-made sample: random images, points 3-12 m ahead seen inside the image, a
+    0.4 m/px crop of S px (+-12.8 m for S = 64)."""
+    g = torch.Generator().manual_seed(seed)
+    f = 0.8 * W
+    cam = Camera(torch.tensor([W, H, f, f, (W - 1) / 2, (H - 1) / 2]))
+    uv = torch.rand(N, 2, generator=g) * torch.tensor([W - 1.0, H - 1.0])
+    z = 3 + torch.rand(N, generator=g) * 9
+    points = cam.unproject(uv, z)
+    mask = torch.ones(N, dtype=torch.bool)
+    if n_valid is not None:
+        mask[n_valid:] = False
+    return Sample(
+        image=torch.rand(3, H, W, generator=g),
+        camera=cam,
+        points_cam=points,
+        points_mask=mask,
+        satellite=torch.rand(3, S, S, generator=g),
+        sat_proj=SatelliteProjection.from_gamma(torch.tensor(0.4), S),
+        sat_center_latlon=torch.tensor([49.0, 8.4], dtype=torch.float64),
+        T_cam2imu=Pose.from_Rt(R_CAM2IMU, torch.tensor([1.0, 0.3, 0.7])),
+        roll_pitch=torch.tensor([0.01, -0.02]),
+        pose_gt=MapPose(torch.tensor([0.5, -0.3, 0.4])),
+        pose_init=MapPose(torch.tensor([1.5, 0.7, 0.45])),
+        timestamp=torch.tensor(1.5e9, dtype=torch.float64),
+        ids={"key": f"handmade/{seed}"},
+    )
+
+
+def test_model_config() -> None:
+    cfg = from_dict(
+        ModelConfig, {"encoder": "vgg16", "strides": [16, 4, 1], "solver": {"iterations": 7}}
+    )
+    assert cfg.strides == (16, 4, 1) and cfg.solver.iterations == 7
+    for bad in ({"encoder": "resnet"}, {"points": "stereo"}, {"strides": [1, 4, 16]},
+                {"strides": [16, 4], "channels": [8, 8, 8]}, {"pretrained": "x.pth"}):  # fmt: skip
+        with pytest.raises(ConfigError):
+            from_dict(ModelConfig, bad)
+
+
+def test_forward_keys_and_shapes() -> None:
+    torch.manual_seed(0)
+    B, N = 2, 200
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    model = SIBCLModel(ModelConfig(**SMALL))
+    pred = model(batch)
+    for key in (
+        "pose",
+        "failed",
+        "covariance",
+        "iterates",
+        "level_poses",
+        "solver",
+        "features",
+        "timing",
+    ):
+        assert key in pred, key
+    assert pred["pose"].shape == (B, 3) and pred["failed"].shape == (B,)
+    assert pred["failed"].dtype == torch.bool and not bool(pred["failed"].any())
+    assert pred["covariance"].shape == (B, 3, 3)
+    assert len(pred["level_poses"]) == 3 and all(p.shape == (B, 3) for p in pred["level_poses"])
+    assert 3 <= len(pred["iterates"]) <= 15
+    for view, (h, w) in (("grd", (48, 160)), ("sat", (64, 64))):
+        levels = pred["features"][view]
+        assert len(levels) == 3
+        for (f, a), s, c in zip(levels, (16, 4, 1), (16, 16, 8), strict=True):
+            assert f.shape == (B, c, math.ceil(h / s), math.ceil(w / s))
+            assert a.shape == (B, 1, math.ceil(h / s), math.ceil(w / s))
+    lv = pred["levels"][-1]
+    assert lv.f_grd.shape == (B, N, 8) and lv.a_grd.shape == (B, N) and lv.grd_valid.all()
+    assert set(pred["timing"]) == {"gafe_ms", "lm_ms"} and all(
+        v >= 0 for v in pred["timing"].values()
+    )
+    loss = model.loss(batch, pred)
+    assert set(loss) >= {"total", "rprb", "pab", "beta"}
+    assert torch.isfinite(loss["total"]) and loss["total"].requires_grad
+    loss["total"].backward()
+    grads = [p.grad for p in model.gafe.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert float(sum(g.abs().sum() for g in grads)) > 0
+    # predict: no autograd
+    out = model.predict(batch)
+    assert not out["pose"].requires_grad
+
+
+def test_ground_features_are_sampled_at_the_projections() -> None:
+    batch = collate_samples([make_sample(seed=3)])
+    model = SIBCLModel(ModelConfig(**SMALL)).eval()
+    pred = model.predict(batch)
+    uv, _ = batch.camera.project(batch.points_cam)
+    f1, _ = pred["features"]["grd"][-1]  # stride 1: a pixel centre at an integer uv
+    i = 17
+    u, v = uv[0, i].round().long().tolist()
+    batch.points_cam[0, i] = batch.camera.unproject(
+        torch.tensor([[float(u), float(v)]]), torch.tensor([7.0])
+    )[0, 0]
+    pred = model.predict(batch)
+    f1, _ = pred["features"]["grd"][-1]
+    assert torch.allclose(pred["levels"][-1].f_grd[0, i], f1[0, :, v, u], atol=1e-5)
+
+
+def test_satellite_side_not_a_multiple_of_16_is_padded() -> None:
+    batch = collate_samples([make_sample(seed=0, S=72)])
+    model = SIBCLModel(ModelConfig(**SMALL))
+    pred = model(batch)
+    assert pred["sat_size_px"] == 80
+    assert [tuple(f.shape[-2:]) for f, _ in pred["features"]["sat"]] == [(5, 5), (20, 20), (80, 80)]
+    assert not bool(pred["failed"].any())
+    assert torch.isfinite(model.loss(batch, pred)["total"])
+
+
+def test_shared_vs_separate_weights() -> None:
+    shared = SIBCLModel(ModelConfig(**SMALL))
+    separate = SIBCLModel(ModelConfig(shared_weights=False, **SMALL))
+    n_gafe = count_parameters(GaFE("light", channels=(16, 16, 8)))
+    assert separate.count_parameters() == shared.count_parameters() + n_gafe
+    assert shared.gafe_sat is None and separate.gafe_sat is not None
+    assert any(k.startswith("gafe_sat.") for k in separate.state_dict())
+    batch = collate_samples([make_sample(seed=0)])
+    assert separate(batch)["pose"].shape == (1, 3)
+
+
+def test_too_few_points_fail_without_exception() -> None:
+    batch = collate_samples(
+        [make_sample(seed=0), make_sample(seed=1, n_valid=5), make_sample(seed=2, n_valid=0)]
+    )
+    model = SIBCLModel(ModelConfig(**SMALL))
+    pred = model(batch)
+    assert pred["failed"].tolist() == [False, True, True]
+    assert torch.isfinite(pred["pose"]).all()
+    assert torch.allclose(pred["pose"][1:], batch.pose_init.data[1:])
+    assert not torch.isnan(pred["covariance"]).any()
+    loss = model.loss(batch, pred)
+    assert torch.isfinite(loss["total"])
+    loss["total"].backward()
+    model.eval()
+    assert model.predict(batch)["failed"].tolist() == [False, True, True]
+
+
+def test_flat_ground_points() -> None:
+    batch = collate_samples([make_sample(seed=0, S=160), make_sample(seed=1, S=160)])
+    pts, mask = flat_ground_points(batch.camera, 300)
+    assert pts.shape == (2, 300, 3) and bool(mask.all())
+    assert torch.allclose(pts[..., 1], torch.full((2, 300), FLAT_GROUND_HEIGHT_M), atol=1e-5)
+    assert bool((pts[..., 2] > 0).all()) and bool((pts[..., 2] <= 40.0 + 1e-3).all())
+    uv, valid = batch.camera.project(pts)
+    assert bool(valid.all()) and bool((uv[..., 1] > batch.camera.c[:, None, 1]).all())
+    pts2, _ = flat_ground_points(batch.camera, 300)
+    assert torch.equal(pts, pts2)  # deterministic
+    # a camera whose image lies entirely above the horizon: no point, the frame fails
+    up = Camera(batch.camera.data.clone())
+    up.data[:, 5] = 500.0
+    _, none = flat_ground_points(up, 50)
+    assert not bool(none.any())
+    model = SIBCLModel(ModelConfig(points="flat_ground", **SMALL))
+    pred = model(batch)
+    assert bool(pred["points_mask"].all()) and not bool(pred["failed"].any())
+    assert torch.isfinite(model.loss(batch, pred)["total"])
+    batch.camera = up
+    assert bool(model(batch)["failed"].all())
+
+
+def test_loss_without_pab() -> None:
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    model = SIBCLModel(ModelConfig(pab=False, **SMALL))
+    loss = model.loss(batch, model(batch))
+    assert loss["pab"].item() == 0.0
+    assert loss["total"].item() == pytest.approx(loss["rprb"].item(), rel=1e-6)
+
+
+# ------------------------------------------------------------------ overfitting the synthetic world
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny synthetic world (2 drives x 2 frames, ~6 s): `sibcl-fg synth`'s pipeline."""
+    from sibcl_fg.data.synthetic.export import synthesize
+
+    root = tmp_path_factory.mktemp("tiny_world")
+    synthesize(root, style="suburb", seed=11, n_drives=2, frames=2, size_m=100.0, margin_m=60.0)
+    return root
+
+
+def test_tiny_model_overfits_two_synthetic_samples(tiny_world: Path) -> None:
+    from sibcl_fg.data.build import SampleConfig
+    from sibcl_fg.data.kitti import KittiCVLConfig, KittiCVLDataset
+    from sibcl_fg.data.sampling import InitPoseConfig
+
+    init = InitPoseConfig(lateral_m=2.0, longitudinal_m=2.0, yaw_deg=5.0)
+    sample_cfg = SampleConfig(image_size=(256, 80), sat_size_px=128, n_points=500, init=init)
+    ds = KittiCVLDataset(
+        KittiCVLConfig(root=tiny_world, split="train", layout="tiles", sample=sample_cfg)
+    )
+    assert len(ds) >= 2
+    batch = collate_samples([ds[0], ds[1]])
+    torch.manual_seed(0)
+    model = SIBCLModel(ModelConfig(channels=(16, 16, 8), solver=SolverConfig(iterations=5)))
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(30):
+        pred = model(batch)
+        loss = model.loss(batch, pred)
+        opt.zero_grad()
+        loss["total"].backward()
+        opt.step()
+        losses.append(loss["total"].item())
+    assert all(math.isfinite(v) for v in losses)
+    end = sum(losses[-3:]) / 3
+    assert end < 0.6 * losses[0], losses
+    # and the refined poses are close to the truth on these (memorised) frames
+    err = pose_errors(pred["pose"].detach(), batch.pose_gt.data)
+    init_err = pose_errors(batch.pose_init.data, batch.pose_gt.data)
+    pos = torch.hypot(err["lateral"], err["longitudinal"])
+    pos0 = torch.hypot(init_err["lateral"], init_err["longitudinal"])
+    assert bool((pos < 0.5 * pos0).all()), (pos, pos0)

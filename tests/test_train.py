@@ -1,0 +1,205 @@
+"""Training: outputs, JSON-lines log, checkpoints, exact resume, configs, 2-process torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from sibcl_fg.checkpoint import load_checkpoint
+from sibcl_fg.config import from_dict, load_config, to_dict
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------- shared world
+@pytest.fixture(scope="session")
+def world_root(synth_root: Path) -> Path:
+    """The session's small synthetic world (``tests/conftest.py``)."""
+    return synth_root
+
+
+# --------------------------------------------------------------------------- stand-in model
+class StandIn(torch.nn.Module):
+    """A tiny model with SIBCLModel's interface: the pose is the prior plus a correction
+    computed from both images; the loss is the squared pose error."""
+
+    def __init__(self, cfg=None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.conv = torch.nn.Conv2d(3, 4, 3, stride=4)
+        self.head = torch.nn.Linear(8, 3)
+
+    def forward(self, batch):
+        t0 = time.perf_counter()
+        g = self.conv(batch.image).mean((2, 3))
+        s = self.conv(batch.satellite).mean((2, 3))
+        delta = self.head(torch.cat([g, s], -1))
+        pose = batch.pose_init.data + delta
+        n = pose.shape[0]
+        ms = (time.perf_counter() - t0) * 1e3
+        return {
+            "pose": pose,
+            "failed": torch.zeros(n, dtype=torch.bool),
+            "covariance": torch.eye(3).expand(n, 3, 3) * 0.01,
+            "timing": {"gafe_ms": ms, "lm_ms": 0.5 * ms},
+        }
+
+    def loss(self, batch, pred):
+        d = pred["pose"] - batch.pose_gt.data
+        yaw = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2]))
+        rprb = d[..., :2].square().sum(-1).mean()
+        pab = yaw.square().mean()
+        return {"total": rprb + pab, "rprb": rprb, "pab": pab, "beta": torch.tensor(0.0)}
+
+
+def _cfg(root: Path, **top):
+    from sibcl_fg.train import TrainConfig
+
+    data = {
+        "root": str(root),
+        "train_split": "train",
+        "val_split": "test1",
+        "layout": "tiles",
+        "sample": {"image_size": [96, 32], "sat_size_px": 64, "n_points": 64},
+    }
+    base = {"data": data, "batch_size": 2, "log_every": 1, "val_every": 2,
+            "checkpoint_every": 2, "val_max_frames": 2, "optim": {"lr": 1e-3},
+            "device": "cpu"}  # fmt: skip
+    base.update(top)
+    return from_dict(TrainConfig, base)
+
+
+def _log(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+# --------------------------------------------------------------------------- tests
+def test_configs_load():
+    from sibcl_fg.train import TrainConfig
+
+    for name in ("sibcl_light", "sibcl_vgg16"):
+        cfg = load_config(TrainConfig, REPO / "configs" / f"{name}.yaml")
+        assert cfg.batch_size == 3
+        assert cfg.data.sample.n_points == 5000
+    light = load_config(TrainConfig, REPO / "configs" / "sibcl_light.yaml")
+    vgg = load_config(TrainConfig, REPO / "configs" / "sibcl_vgg16.yaml")
+    assert light.model.encoder == "light" and vgg.model.encoder == "vgg16"
+    assert light.data.sample.image_size == (624, 192) and light.data.sample.sat_size_px == 512
+    assert vgg.data.sample.sat_size_px == 1280 and vgg.optim.lr == 1e-5
+    over = load_config(TrainConfig, REPO / "configs" / "sibcl_light.yaml",
+                       ["max_steps=7", "optim.lr=0.001", "model.solver.iterations=3"])  # fmt: skip
+    assert over.max_steps == 7 and over.optim.lr == 1e-3 and over.model.solver.iterations == 3
+
+
+def test_train_outputs_and_exact_resume(world_root, tmp_path):
+    from sibcl_fg.train import TrainConfig, train
+
+    # uninterrupted: 5 steps (train split: 5 frames, batch 2 -> 3 batches an epoch)
+    full = train(_cfg(world_root, max_steps=5), tmp_path / "full", model_factory=StandIn,
+                 progress=False)  # fmt: skip
+    assert full["step"] == 5 and full["stopped"] == "max_steps"
+
+    # interrupted after 2 steps (mid-epoch), then resumed to 5
+    out = tmp_path / "run"
+    first = train(_cfg(world_root, max_steps=2), out, model_factory=StandIn, progress=False)
+    assert first["step"] == 2
+    for name in ("last.pt", "best.pt", "log.jsonl", "config.yaml"):
+        assert (out / name).is_file(), name
+    cfg_back = load_config(TrainConfig, out / "config.yaml")
+    assert to_dict(cfg_back) == to_dict(_cfg(world_root, max_steps=2))
+    lines = _log(out / "log.jsonl")
+    train_lines = [e for e in lines if e["kind"] == "train"]
+    assert [e["step"] for e in train_lines] == [1, 2]
+    for e in train_lines:
+        assert {"step", "epoch", "loss", "rprb", "pab", "beta", "lr", "time"} <= set(e)
+        assert e["lr"] == pytest.approx(1e-3)
+    val = [e for e in lines if e["kind"] == "val"]
+    assert val and val[0]["val"]["n_frames"] == 2
+    ck = load_checkpoint(out / "last.pt")
+    assert (ck["step"], ck["epoch"], ck["batch_in_epoch"]) == (2, 0, 2)
+    assert ck["train_config"]["data"]["sample"]["n_points"] == 64
+
+    resumed = train(_cfg(world_root, max_steps=5), out, resume=True, model_factory=StandIn,
+                    progress=False)  # fmt: skip
+    assert resumed["step"] == 5
+    steps = [e["step"] for e in _log(out / "log.jsonl") if e["kind"] == "train"]
+    assert steps == [1, 2, 3, 4, 5]
+    a = load_checkpoint(tmp_path / "full" / "last.pt")
+    b = load_checkpoint(out / "last.pt")
+    assert (b["step"], b["epoch"]) == (a["step"], a["epoch"]) == (5, 1)
+    for k, v in a["model"].items():
+        assert torch.equal(b["model"][k], v), f"resumed weights differ from uninterrupted: {k}"
+    with pytest.raises(FileNotFoundError, match="last.pt"):
+        train(_cfg(world_root, max_steps=1), tmp_path / "none", resume=True,
+              model_factory=StandIn, progress=False)  # fmt: skip
+
+
+def test_resume_changed_config_keeps_steps(world_root, tmp_path):
+    from sibcl_fg.train import train
+
+    cfg = _cfg(world_root, max_steps=1, val_every=0, data={**to_dict(_cfg(world_root).data),
+               "val_split": None})  # fmt: skip
+    train(cfg, tmp_path, model_factory=StandIn, progress=False)
+    assert not (tmp_path / "best.pt").exists()  # no validation split, no best model
+    more = train(replace(cfg, max_steps=2, batch_size=1), tmp_path, resume=True,
+                 model_factory=StandIn, progress=False)  # fmt: skip
+    assert more["step"] == 2
+
+
+def _torchrun(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           "--standalone", "-m", "sibcl_fg.cli", *args]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
+                          cwd=REPO)  # fmt: skip
+
+
+TINY = [
+    "model.channels=[8, 8, 4]",
+    "model.solver.iterations=2",
+    "data.sample.image_size=[128, 48]",
+    "data.sample.sat_size_px=128",  # ~25 m: with a +-3 m prior the points stay on the crop
+    "data.sample.n_points=128",
+    "data.sample.init.lateral_m=3",
+    "data.sample.init.longitudinal_m=3",
+    "data.sample.init.yaw_deg=10",
+    "data.layout=tiles",
+    "data.val_split=test1",
+    "val_max_frames=2",
+    "batch_size=1",
+    "num_workers=0",
+    "log_every=1",
+    "checkpoint_every=1",
+    "device=cpu",
+]
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_cli(world_root, tmp_path):
+    """2 CPU processes (gloo, DistributedDataParallel) through the CLI, then a resume."""
+    out = tmp_path / "ddp"
+    res = _torchrun("train", "--config", str(REPO / "configs" / "sibcl_light.yaml"),
+                    "--out", str(out), f"data.root={world_root}", "max_steps=2", *TINY)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    for name in ("last.pt", "log.jsonl", "config.yaml"):
+        assert (out / name).is_file(), name
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["step"] == 2 and ck["world_size"] == 2 and len(ck["rng"]) == 2
+    lines = [e for e in _log(out / "log.jsonl") if e["kind"] == "train"]
+    assert [e["step"] for e in lines] == [1, 2]  # rank 0 alone writes
+    assert all(e["loss"] > 0 and e["grad_norm"] > 0 for e in lines)  # real gradients flowed
+    assert (out / "best.pt").is_file()  # validation ran on both ranks' shards
+    # resume (2 processes again, config taken from OUT/config.yaml) continues the step count
+    res = _torchrun("train", "--out", str(out), "--resume", "max_steps=3")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    assert load_checkpoint(out / "last.pt")["step"] == 3
+    steps = [e["step"] for e in _log(out / "log.jsonl") if e["kind"] == "train"]
+    assert steps == [1, 2, 3]
