@@ -1,0 +1,52 @@
+"""Bundle a trained checkpoint as the package's default model (sibcl_fg/assets/).
+
+Drops the optimizer and RNG state (the bundle is for inference and fine-tuning), keeps the
+model weights, model config and training config, and writes next to it the training config as
+YAML and the given evaluation metrics.json files.
+
+    python scripts/bundle_model.py outputs/train_default/best.pt [--eval NAME=metrics.json ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+from pathlib import Path
+
+import torch
+import yaml
+
+from sibcl_fg.checkpoint import load_checkpoint
+from sibcl_fg.config import atomic_write_bytes, atomic_write_text
+
+ASSETS = Path(__file__).resolve().parents[1] / "sibcl_fg" / "assets"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("--eval", nargs="*", default=[], help="NAME=path/to/metrics.json")
+    ap.add_argument("--name", default="sibcl_default")
+    args = ap.parse_args()
+    ckpt = load_checkpoint(args.checkpoint)
+    bundle = {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng")}
+    bundle["extra"] = {**dict(bundle.get("extra") or {}), "bundled_from": str(args.checkpoint)}
+    buf = io.BytesIO()
+    torch.save(bundle, buf)
+    atomic_write_bytes(ASSETS / f"{args.name}.pt", buf.getvalue())
+    atomic_write_text(
+        ASSETS / f"{args.name}.yaml", yaml.safe_dump(bundle["train_config"], sort_keys=False)
+    )
+    evals = {}
+    for item in args.eval:
+        name, _, path = item.partition("=")
+        evals[name] = json.loads(Path(path).read_text())
+    meta = {"step": bundle["step"], "best_val": bundle["best_val"], "eval": evals}
+    atomic_write_text(ASSETS / f"{args.name}_eval.json", json.dumps(meta, indent=1))
+    size_mb = (ASSETS / f"{args.name}.pt").stat().st_size / 2**20
+    print(f"wrote {ASSETS / (args.name + '.pt')} ({size_mb:.1f} MB), step {bundle['step']}")
+
+
+if __name__ == "__main__":
+    main()
