@@ -1,5 +1,5 @@
-"""The main job (`sibcl-fg demo`). Until the synthetic world and the model exist, it runs the
-geometry core on the real KITTI OXTS log when one is at hand and says what is still missing."""
+"""The main job (`sibcl-fg demo`). Until the sequential localizer and the report exist, it runs
+the geometry core on the real KITTI OXTS log when one is at hand and says what is still missing."""
 
 from __future__ import annotations
 
@@ -26,10 +26,9 @@ SHARED_OXTS = (
 )
 
 MISSING = [
-    "synthetic world (issue: synthetic world)",
-    "dataset loaders (issue: datasets)",
-    "SIBCL model, solver and training (issue: SIBCL single-frame localizer)",
-    "KISS-ICP + GTSAM fusion (issue: sequential localizer)",
+    "the demo drive and the single-frame evaluation in the demo (issue: main job); meanwhile run"
+    " `sibcl-fg synth` and `sibcl-fg evaluate` (README)",
+    "KISS-ICP + GTSAM fusion, `sibcl-fg smooth` (issue: sequential localizer)",
     "plots and report (issue: main job)",
 ]
 
@@ -61,7 +60,7 @@ def run_demo(out: Path) -> dict:
         log.warning("no real KITTI OXTS log at %s: skipping the geometry check", SHARED_OXTS)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
-    print("sibcl-fg demo: the geometry core runs; still missing:")
+    print("sibcl-fg demo: geometry check done; still missing from the demo:")
     for item in MISSING:
         print(f"  - {item}")
     print(f"summary written to {run_dir / 'summary.json'}")
