@@ -21,6 +21,7 @@ from sibcl_fg.solver import (
     lm_step,
     residuals,
 )
+from sibcl_fg.solver.analytic import make_scene
 from sibcl_fg.solver.robust import ROBUST_COSTS
 
 F64 = torch.float64
@@ -63,11 +64,6 @@ def random_points(B, N, seed=0, dtype=F64, spread=12.0):
     return (torch.rand(B, N, 3, generator=g, dtype=dtype) * 2 - 1) * spread
 
 
-def plane_waves(xy, freqs, phase):
-    a = xy @ freqs.T + phase
-    return torch.cat([torch.cos(a), torch.sin(a)], -1) / math.sqrt(freqs.shape[0])
-
-
 def analytic_scene(
     B=3,
     N=2000,
@@ -80,54 +76,8 @@ def analytic_scene(
     dtype=F64,
     seed=0,
 ):
-    """Satellite feature maps rendered from a smooth analytic field at 3 levels, ground
-    features from the same field at the true point positions, attention 1."""
-    g = torch.Generator().manual_seed(seed)
-
-    def rand(*shape):
-        return torch.rand(*shape, generator=g, dtype=F64)
-
-    proj = SatelliteProjection.from_gamma(torch.full((B,), gamma, dtype=F64), S)
-    pose_gt = torch.stack([rand(B) * 6 - 3, rand(B) * 6 - 3, (rand(B) * 2 - 1) * math.pi], -1)
-    ang = rand(B) * 2 * math.pi
-    sign = torch.where(rand(B) < 0.5, -1.0, 1.0)
-    d = torch.stack(
-        [offset[0] * torch.cos(ang), offset[0] * torch.sin(ang), sign * math.radians(offset[1])],
-        -1,
-    )
-    pts = torch.stack([rand(B, N) * 45 - 5, rand(B, N) * 40 - 20, rand(B, N) * 4 - 1.5], -1)
-    xy = body_to_sat_uv(pts, pose_gt, proj)  # pixels of the true positions
-    xy = torch.stack([(xy[..., 0] - (S - 1) / 2) * gamma, -(xy[..., 1] - (S - 1) / 2) * gamma], -1)
-    levels = []
-    for st, C, (lo, hi) in zip(strides, channels, wavelengths, strict=True):
-        K = C // 2
-        lam = lo + (hi - lo) * rand(K)
-        th = rand(K) * 2 * math.pi
-        freqs = (2 * math.pi / lam)[:, None] * torch.stack([torch.cos(th), torch.sin(th)], -1)
-        phase = rand(K) * 2 * math.pi
-        Wl = S // st
-        u = (torch.arange(Wl, dtype=F64) + 0.5) * st - 0.5
-        c0 = (S - 1) / 2
-        grid = torch.stack(torch.meshgrid((u - c0) * gamma, -(u - c0) * gamma, indexing="xy"), -1)
-        fmap = plane_waves(grid, freqs, phase).permute(2, 0, 1)[None].expand(B, -1, -1, -1)
-        levels.append(
-            LevelInput(
-                F_sat=fmap.to(dtype).contiguous(memory_format=torch.channels_last),
-                A_sat=torch.ones(B, 1, Wl, Wl, dtype=dtype),
-                f_grd=plane_waves(xy, freqs, phase).to(dtype),
-                a_grd=torch.ones(B, N, dtype=dtype),
-                grd_valid=torch.ones(B, N, dtype=torch.bool),
-            )
-        )
-    return {
-        "points": pts.to(dtype),
-        "mask": torch.ones(B, N, dtype=torch.bool),
-        "proj": proj.to(dtype),
-        "S": S,
-        "pose_gt": pose_gt.to(dtype),
-        "pose_init": (pose_gt + d).to(dtype),
-        "levels": levels,
-    }
+    """The library's analytic problem (sibcl_fg.solver.analytic) at test sizes, float64."""
+    return make_scene(B, N, S, gamma, strides, channels, wavelengths, offset, dtype, seed)
 
 
 def solve(solver, sc, **over):
