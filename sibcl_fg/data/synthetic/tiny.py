@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from sibcl_fg.data.calib import IMU_HEIGHT_M
 from sibcl_fg.data.synthetic.world import (
     CLASSES,
     Buildings,
@@ -149,3 +150,13 @@ def tiny_town(seed: int = 0, size_m: float = 120.0, ground_res_m: float = 0.1) -
         satellite_cars=sat,
         moving_cars=moving,
     )
+
+
+def level_vehicle_pose(town: Town, x: float, y: float, yaw: float) -> np.ndarray:
+    """T_imu2enu (4, 4) of a level vehicle at (x, y) heading `yaw` (rad), IMU 0.93 m above the
+    terrain (KITTI mounting): a simple stand-in for a drive's pose in sensor tests."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = [x, y, float(town.terrain.height(x, y)) + IMU_HEIGHT_M]
+    return T

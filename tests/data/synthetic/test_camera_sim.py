@@ -3,34 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
-from sibcl_fg.data.calib import IMU_HEIGHT_M, KittiCalib
+from sibcl_fg.data.calib import KittiCalib
 from sibcl_fg.data.synthetic.camera_sim import camera_rays, render_camera
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
+from sibcl_fg.data.synthetic.tiny import level_vehicle_pose
 from sibcl_fg.data.synthetic.world import CLASSES
 
 SUN = np.array([0.4, -0.5, 0.77])
-
-
-@pytest.fixture(scope="module")
-def town():
-    return tiny_town()
-
-
-@pytest.fixture(scope="module")
-def caster(town):
-    return SceneCaster(town)
-
-
-def T_imu2enu(town, x, y, yaw):
-    """Vehicle pose on the road: IMU 0.93 m above the terrain, level, heading yaw."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = [x, y, float(town.terrain.height(x, y)) + IMU_HEIGHT_M]
-    return T
 
 
 def half_kitti():
@@ -44,7 +23,7 @@ def half_kitti():
 
 def test_street_view_sky_on_top_road_at_bottom(town, caster):
     cal, K, size = half_kitti()
-    T_cam = T_imu2enu(town, -40.0, -2.0, 0.0) @ cal.T_cam2imu
+    T_cam = level_vehicle_pose(town, -40.0, -2.0, 0.0) @ cal.T_cam2imu
     np.testing.assert_allclose(T_cam[2, 3] - town.terrain.height(-40.0, -2.0), 1.65, atol=0.02)
     img, depth = render_camera(caster, town, T_cam, K, size, SUN, 1.0, np.random.default_rng(0))
     w, h = size
@@ -69,7 +48,7 @@ def test_street_view_sky_on_top_road_at_bottom(town, caster):
 
 def test_depth_is_camera_z_and_unprojects_onto_the_ground(town, caster):
     cal, K, size = half_kitti()
-    T_cam = T_imu2enu(town, -40.0, -2.0, 0.3) @ cal.T_cam2imu
+    T_cam = level_vehicle_pose(town, -40.0, -2.0, 0.3) @ cal.T_cam2imu
     _, depth = render_camera(caster, town, T_cam, K, size, SUN, 1.0, None)
     w, h = size
     v, u = np.mgrid[h - 60 : h, 0:w]
@@ -109,7 +88,7 @@ def test_shadow_of_a_parked_car_seen_from_above(town, caster):
 
 def test_determinism_exposure_noise_and_dynamic_cars(town, caster):
     cal, K, size = half_kitti()
-    T_cam = T_imu2enu(town, 2.0, -56.0, np.pi / 2) @ cal.T_cam2imu
+    T_cam = level_vehicle_pose(town, 2.0, -56.0, np.pi / 2) @ cal.T_cam2imu
     a, da = render_camera(caster, town, T_cam, K, size, SUN, 1.0, np.random.default_rng(5))
     b, db = render_camera(caster, town, T_cam, K, size, SUN, 1.0, np.random.default_rng(5))
     assert a.tobytes() == b.tobytes() and da.tobytes() == db.tobytes()

@@ -6,32 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from sibcl_fg.data.calib import IMU_HEIGHT_M, KittiCalib
+from sibcl_fg.data.calib import KittiCalib
 from sibcl_fg.data.synthetic.camera_sim import render_camera
 from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, beam_elevations_deg, simulate_scan
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
+from sibcl_fg.data.synthetic.tiny import level_vehicle_pose
 from sibcl_fg.data.synthetic.world import CLASSES
 
 CAL = KittiCalib()
-
-
-@pytest.fixture(scope="module")
-def town():
-    return tiny_town()
-
-
-@pytest.fixture(scope="module")
-def caster(town):
-    return SceneCaster(town)
-
-
-def T_imu2enu(town, x, y, yaw):
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = [x, y, float(town.terrain.height(x, y)) + IMU_HEIGHT_M]
-    return T
 
 
 def straight_drive(town, x0, y0, speed):
@@ -40,7 +21,7 @@ def straight_drive(town, x0, y0, speed):
     def pose_velo_at(times):
         return np.stack(
             [
-                T_imu2enu(town, x0 + speed * t, y0, 0.0) @ CAL.T_velo2imu
+                level_vehicle_pose(town, x0 + speed * t, y0, 0.0) @ CAL.T_velo2imu
                 for t in np.atleast_1d(times)
             ]
         )
@@ -99,7 +80,7 @@ def test_scan_fields_and_time_fraction(static_scan):
 
 
 def test_lidar_agrees_with_the_camera_depth(town, caster, static_scan):
-    T_imu = T_imu2enu(town, -40.0, -2.0, 0.0)
+    T_imu = level_vehicle_pose(town, -40.0, -2.0, 0.0)
     _, depth = render_camera(
         caster, town, T_imu @ CAL.T_cam2imu, CAL.K, CAL.image_size, (0.4, -0.5, 0.77), 1.0, None
     )

@@ -13,18 +13,7 @@ from sibcl_fg.data.synthetic.materials import (
     reflectance,
 )
 from sibcl_fg.data.synthetic.scene import PARTS, SceneCaster, terrain_mesh, triangulate_polygon
-from sibcl_fg.data.synthetic.tiny import tiny_town
 from sibcl_fg.data.synthetic.world import CLASSES, Cars
-
-
-@pytest.fixture(scope="module")
-def town():
-    return tiny_town()
-
-
-@pytest.fixture(scope="module")
-def caster(town):
-    return SceneCaster(town)
 
 
 def down(caster, xy, dynamic=None, z0=1000.0):
