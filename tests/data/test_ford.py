@@ -16,7 +16,6 @@ import yaml
 
 from sibcl_fg.data.augment import AugmentConfig
 from sibcl_fg.data.build import SampleConfig
-from sibcl_fg.data.calib import IMU_HEIGHT_M
 from sibcl_fg.data.ford import (
     FORD_IMAGE_SIZE,
     FordCVLConfig,
@@ -36,7 +35,7 @@ from sibcl_fg.data.synthetic.ford_layout import (
 )
 from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
 from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
+from sibcl_fg.data.synthetic.tiny import StraightDrive, tiny_town
 from sibcl_fg.data.synthetic.world import CLASSES, GROUND_CLASSES
 from sibcl_fg.geometry.geodesy import latlon_to_pixel, meters_per_pixel
 from sibcl_fg.geometry.pose import euler_zyx_to_R
@@ -47,26 +46,6 @@ LOG = "2017-10-26-V2-Log4"
 SAT_PX = 512
 ROADLIKE = {CLASSES[c] for c in ("road", "marking", "crosswalk")}
 GROUND = {CLASSES[c] for c in GROUND_CLASSES}
-
-
-class StraightDrive:
-    """Constant speed along a heading on the terrain, IMU 0.93 m above the road."""
-
-    def __init__(self, town, x0, y0, yaw, speed, t0, n=N_FRAMES):
-        self.town, self.p0, self.yaw, self.speed, self.t0 = town, np.array([x0, y0]), yaw, speed, t0
-        self.timestamps_s = t0 + 0.1 * np.arange(n)
-        self.T_imu2enu = self.pose_at(self.timestamps_s)
-
-    def pose_at(self, t):
-        t = np.atleast_1d(np.asarray(t, float))
-        d = np.array([np.cos(self.yaw), np.sin(self.yaw)])
-        xy = self.p0 + (t - self.t0)[:, None] * self.speed * d
-        T = np.tile(np.eye(4), (len(t), 1, 1))
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        T[:, :2, :2] = [[c, -s], [s, c]]
-        T[:, :2, 3] = xy
-        T[:, 2, 3] = self.town.terrain.height(xy[:, 0], xy[:, 1]) + IMU_HEIGHT_M
-        return T
 
 
 def tree_hash(root: Path) -> str:
@@ -84,7 +63,7 @@ def world():
     frame = ford_frame()
     caster = SceneCaster(town)
     sat = render_satellite(town, frame, SatelliteConfig(seed=0), np.random.default_rng(0), caster)
-    drive = StraightDrive(town, -12.0, -2.0, 0.06, 8.0, t0=3.0)
+    drive = StraightDrive(town, -12.0, -2.0, 0.06, 8.0, t0=3.0, n=N_FRAMES)
     return dict(town=town, frame=frame, caster=caster, sat=sat, drive=drive)
 
 

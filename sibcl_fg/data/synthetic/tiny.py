@@ -160,3 +160,47 @@ def level_vehicle_pose(town: Town, x: float, y: float, yaw: float) -> np.ndarray
     T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
     T[:3, 3] = [x, y, float(town.terrain.height(x, y)) + IMU_HEIGHT_M]
     return T
+
+
+class StraightDrive:
+    """A drive-like stand-in for tests: constant speed along a heading on the terrain, IMU
+    0.93 m above the road, frames at 10 Hz from `t0` (s); the interface of `drives.Drive`
+    that the exporters use (timestamps_s, T_imu2enu, speed_mps, pose_at, *_at)."""
+
+    def __init__(
+        self,
+        town: Town,
+        x0: float,
+        y0: float,
+        yaw: float,
+        speed: float,
+        t0: float,
+        n: int,
+        name: str = "straight",
+    ) -> None:
+        self.town, self.name = town, name
+        self.p0, self.yaw, self.speed, self.t0 = np.array([x0, y0]), yaw, speed, t0
+        self.timestamps_s = t0 + 0.1 * np.arange(n)
+        self.T_imu2enu = self.pose_at(self.timestamps_s)
+        self.speed_mps = np.full(n, speed)
+
+    def pose_at(self, t: np.ndarray) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, float))
+        d = np.array([np.cos(self.yaw), np.sin(self.yaw)])
+        xy = self.p0 + (t - self.t0)[:, None] * self.speed * d
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        T[:, :2, :2] = [[c, -s], [s, c]]
+        T[:, :2, 3] = xy
+        T[:, 2, 3] = self.town.terrain.height(xy[:, 0], xy[:, 1]) + IMU_HEIGHT_M
+        return T
+
+    def velocity_at(self, t: np.ndarray) -> np.ndarray:
+        v = self.speed * np.array([np.cos(self.yaw), np.sin(self.yaw), 0.0])
+        return np.tile(v, (len(np.atleast_1d(t)), 1))
+
+    def acceleration_at(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((len(np.atleast_1d(t)), 3))
+
+    def angular_rate_at(self, t: np.ndarray) -> np.ndarray:
+        return np.zeros((len(np.atleast_1d(t)), 3))

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sibcl_fg.data.calib import IMU_HEIGHT_M, KittiCalib, read_kitti_calib
+from sibcl_fg.data.calib import KittiCalib, read_kitti_calib
 from sibcl_fg.data.oxts import read_timestamps
 from sibcl_fg.data.synthetic.export import (
     SATMAP_SIZE_PX,
@@ -28,7 +28,7 @@ from sibcl_fg.data.synthetic.lidar_sim import LidarConfig
 from sibcl_fg.data.synthetic.oxts_sim import KITTI_OXTS_DATAFORMAT
 from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
 from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
+from sibcl_fg.data.synthetic.tiny import StraightDrive, tiny_town
 from sibcl_fg.data.synthetic.world import CLASSES
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel, oxts_to_poses
 
@@ -36,39 +36,6 @@ N_FRAMES = 3
 STAMP_RE = re.compile(r"^\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}\.\d{9}$")
 GROUND = {CLASSES[c] for c in ("road", "marking", "crosswalk", "sidewalk", "curb", "grass",
                                "parking", "field", "dirt")}  # fmt: skip
-
-
-class StraightDrive:
-    """A drive-like stand-in: constant speed along a heading, on the terrain, IMU 0.93 m up."""
-
-    def __init__(self, town, name, x0, y0, yaw, speed, t0, n=N_FRAMES):
-        self.town, self.name = town, name
-        self.p0, self.yaw, self.speed, self.t0 = np.array([x0, y0]), yaw, speed, t0
-        self.timestamps_s = t0 + 0.1 * np.arange(n)
-        self.T_imu2enu = self.pose_at(self.timestamps_s)
-        self.speed_mps = np.full(n, speed)
-
-    def pose_at(self, t):
-        t = np.atleast_1d(np.asarray(t, float))
-        d = np.array([np.cos(self.yaw), np.sin(self.yaw)])
-        xy = self.p0 + (t - self.t0)[:, None] * self.speed * d
-        T = np.tile(np.eye(4), (len(t), 1, 1))
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        T[:, :2, :2] = [[c, -s], [s, c]]
-        T[:, :2, 3] = xy
-        T[:, 2, 3] = self.town.terrain.height(xy[:, 0], xy[:, 1]) + IMU_HEIGHT_M
-        return T
-
-    def velocity_at(self, t):
-        t = np.atleast_1d(t)
-        v = self.speed * np.array([np.cos(self.yaw), np.sin(self.yaw), 0.0])
-        return np.tile(v, (len(t), 1))
-
-    def acceleration_at(self, t):
-        return np.zeros((len(np.atleast_1d(t)), 3))
-
-    def angular_rate_at(self, t):
-        return np.zeros((len(np.atleast_1d(t)), 3))
 
 
 def small_calib() -> KittiCalib:
@@ -86,8 +53,8 @@ def make_world(out: Path, seed: int = 0) -> dict:
     frame = LocalFrame(c.origin_lat, c.origin_lon, c.origin_alt)
     sat = render_satellite(town, frame, SatelliteConfig(seed=seed), np.random.default_rng(seed))
     drives = [
-        StraightDrive(town, "east", -15.0, -2.0, 0.0, 8.0, t0=3.0),
-        StraightDrive(town, "south", -2.0, 25.0, -np.pi / 2, 6.0, t0=40.0),
+        StraightDrive(town, -15.0, -2.0, 0.0, 8.0, t0=3.0, n=N_FRAMES, name="east"),
+        StraightDrive(town, -2.0, 25.0, -np.pi / 2, 6.0, t0=40.0, n=N_FRAMES, name="south"),
     ]
     calib = small_calib()
     opts = ExportOptions(lidar=LidarConfig(az_step_deg=0.6))
