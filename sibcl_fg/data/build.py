@@ -36,7 +36,7 @@ from sibcl_fg.data.sample import Sample
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, frame_rng, sample_init_offset
 from sibcl_fg.data.satmap import SatCrop
 from sibcl_fg.geometry.camera import Camera
-from sibcl_fg.geometry.map_pose import MapPose
+from sibcl_fg.geometry.map_pose import MapPose, pose_errors
 from sibcl_fg.geometry.pose import Pose, euler_zyx_to_R
 from sibcl_fg.geometry.satellite import SatelliteProjection, body_to_sat_uv
 
@@ -139,6 +139,7 @@ def build_sample(
     cfg: SampleConfig,
     init_offset: tuple[float, float, float] | None = None,
     rng: np.random.Generator | None = None,
+    init_latlon_yaw: tuple[float, float, float] | None = None,
 ) -> Sample:
     """Assemble a :class:`Sample` (see the module docstring for the chain).
 
@@ -150,6 +151,11 @@ def build_sample(
     ``init_offset`` and ``sat_source`` added). ``init_offset`` = (d_lat_m, d_lon_m,
     d_yaw_rad), default drawn from ``frame_key(ids)`` and ``cfg.init``. ``rng`` overrides the
     per-frame seeded point sampling (e.g. a fresh draw per training epoch).
+
+    ``init_latlon_yaw = (lat_deg, lon_deg, yaw_rad)`` gives the prior directly (the sequential
+    localizer's prediction) instead of an offset from the truth; the points are then tested
+    against the satellite crop at that prior, not at the true pose, so that the truth chooses
+    nothing the localizer sees (``init_offset`` is then recorded as the prior's offset).
     """
     key = frame_key(ids)
     where = f"frame {key}"
@@ -189,8 +195,13 @@ def build_sample(
     T_c2l[:3, 3] = R_level @ T_c2i[:3, 3]
     en = np.asarray(sat.local_frame().to_local(float(lat), float(lon)), np.float64)[:2]
     pose_gt_np = np.array([en[0], en[1], float(yaw)], np.float64)
+    pose_valid_np = pose_gt_np
+    if init_latlon_yaw is not None:
+        lat_i, lon_i, yaw_i = (float(v) for v in init_latlon_yaw)
+        en_i = np.asarray(sat.local_frame().to_local(lat_i, lon_i), np.float64)[:2]
+        pose_valid_np = np.array([en_i[0], en_i[1], yaw_i], np.float64)
     ok = valid_point_mask(
-        p_cam, camera, T_c2l, pose_gt_np, sat.proj, cfg.min_depth_m, cfg.max_depth_m
+        p_cam, camera, T_c2l, pose_valid_np, sat.proj, cfg.min_depth_m, cfg.max_depth_m
     )
     valid = np.flatnonzero(ok)
 
@@ -208,11 +219,18 @@ def build_sample(
         chosen = np.tile(np.asarray(PAD_POINT_CAM, np.float32), (n, 1))
 
     # 5. poses
-    if init_offset is None:
-        init_offset = sample_init_offset(key, cfg.init)
-    d_lat, d_lon, d_yaw = (float(v) for v in init_offset)
     pose_gt = MapPose(torch.tensor(pose_gt_np, dtype=torch.float64))
-    pose_init = apply_offset(pose_gt, d_lat, d_lon, d_yaw)
+    if init_latlon_yaw is not None:
+        pose_init = MapPose(torch.tensor(pose_valid_np, dtype=torch.float64))
+        err = pose_errors(pose_init, pose_gt)
+        d_lat = float(err["lateral"])
+        d_lon = float(err["longitudinal"])
+        d_yaw = float(np.radians(float(err["yaw_deg"])))
+    else:
+        if init_offset is None:
+            init_offset = sample_init_offset(key, cfg.init)
+        d_lat, d_lon, d_yaw = (float(v) for v in init_offset)
+        pose_init = apply_offset(pose_gt, d_lat, d_lon, d_yaw)
 
     out_ids = dict(ids)
     out_ids.setdefault("key", key)

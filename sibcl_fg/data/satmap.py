@@ -374,12 +374,21 @@ class XyzTileMap(SatelliteMap):
             if not self.has_tile(x, y)
         ]
 
-    def read_window(self, gx0: int, gy0: int, width: int, height: int) -> np.ndarray:
-        """The global pixel window ``[gx0, gx0 + width) x [gy0, gy0 + height)``, stitched."""
+    def read_window(
+        self, gx0: int, gy0: int, width: int, height: int, fill_missing: bool = False
+    ) -> np.ndarray:
+        """The global pixel window ``[gx0, gx0 + width) x [gy0, gy0 + height)``, stitched.
+
+        A tile that is not on disk raises :class:`SatelliteCoverageError`, or, with
+        ``fill_missing``, leaves its part of the window black (zeros); a window with no tile
+        at all raises in both cases.
+        """
         gx0, gy0, width, height = int(gx0), int(gy0), int(width), int(height)
         t = self.tile_px
         out: np.ndarray | None = None
         for tx, ty in self._tiles_of_window(gx0, gy0, width, height):
+            if fill_missing and not self.has_tile(tx, ty):
+                continue
             tile = self.tile(tx, ty)
             if out is None:
                 out = np.zeros((height, width, *tile.shape[2:]), tile.dtype)
@@ -388,7 +397,11 @@ class XyzTileMap(SatelliteMap):
             out[b0 - gy0 : b1 - gy0, a0 - gx0 : a1 - gx0] = tile[
                 b0 - ty * t : b1 - ty * t, a0 - tx * t : a1 - tx * t
             ]
-        assert out is not None
+        if out is None:
+            raise SatelliteCoverageError(
+                f"global pixel window ({gx0}, {gy0}) {width} x {height} px: no tile of it is on "
+                f"disk; {self.coverage()}"
+            )
         return out
 
     def window_of(self, lat: float, lon: float, size_px: int) -> tuple[int, int]:

@@ -149,17 +149,41 @@ class SIBCLModel(nn.Module):
         return batch.points_cam, batch.points_mask.bool(), batch.points_level()
 
     # ------------------------------------------------------------------ forward
-    def forward(self, batch: Sample) -> dict[str, Any]:
+    def satellite_features(self, sat: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """GaFE levels ``[(features, attention), ...]`` of satellite images (B, 3, S, S)
+        whose side is a multiple of the coarsest stride (a window the sequential localizer
+        caches and slices crops from)."""
+        if int(sat.shape[-1]) % max(self.cfg.strides) or int(sat.shape[-2]) % max(self.cfg.strides):
+            raise ValueError(
+                f"satellite window {tuple(sat.shape[-2:])} px: each side must be a multiple of "
+                f"the coarsest stride {max(self.cfg.strides)}"
+            )
+        return (self.gafe_sat or self.gafe)(sat)
+
+    def forward(
+        self,
+        batch: Sample,
+        sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> dict[str, Any]:
+        """Refine ``batch.pose_init``; ``sat_levels`` (optional) are precomputed satellite
+        GaFE levels of exactly ``batch.satellite`` (e.g. sliced from a cached larger window),
+        whose side must then be a multiple of the coarsest stride."""
         image, sat = batch.image, batch.satellite
         t0 = time.perf_counter()
         # the solver maps crop pixels to level pixels as (uv + 0.5) * Ws / S - 0.5, exact for
         # GaFE (stride s: (uv + 0.5) / s - 0.5) only when S is a multiple of the coarsest
         # stride: pad the crop on the right and bottom (pixel coordinates are unchanged)
         pad = (-int(sat.shape[-1])) % max(self.cfg.strides)
+        if sat_levels is not None and pad:
+            raise ValueError(
+                f"precomputed satellite levels need a crop side that is a multiple of "
+                f"{max(self.cfg.strides)} px, got {int(sat.shape[-1])}"
+            )
         if pad:
             sat = F.pad(sat, (0, pad, 0, pad), mode="replicate")
         grd_levels = self.gafe(image)
-        sat_levels = (self.gafe_sat or self.gafe)(sat)
+        if sat_levels is None:
+            sat_levels = (self.gafe_sat or self.gafe)(sat)
         _sync(sat_levels[-1][0])
         t1 = time.perf_counter()
 
@@ -193,9 +217,13 @@ class SIBCLModel(nn.Module):
         }
 
     @torch.no_grad()
-    def predict(self, batch: Sample) -> dict[str, Any]:
+    def predict(
+        self,
+        batch: Sample,
+        sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+    ) -> dict[str, Any]:
         """``forward`` without autograd (the train/eval mode is left as it is)."""
-        return self.forward(batch)
+        return self.forward(batch, sat_levels)
 
     # ------------------------------------------------------------------ loss
     def loss(self, batch: Sample, pred: dict[str, Any]) -> dict[str, torch.Tensor]:

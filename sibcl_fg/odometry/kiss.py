@@ -2,6 +2,14 @@
 
 The only module of the project that imports kiss_icp. Scans are deskewed by KISS-ICP with the
 per-point KITTI timestamps (fraction of the 10 Hz sweep, 0.5 * (-atan2(y, x) / pi + 1)).
+
+:func:`planar_deltas` turns the scan poses ``T_velo2odom`` into the vehicle's planar motion
+between frames: the relative motion of the IMU frame ``T_imu_prev->imu_cur = T_velo2imu
+T_velo2odom_prev^-1 T_velo2odom_cur T_velo2imu^-1`` is expressed in the levelled frame of the
+earlier pose (its roll and pitch from the IMU removed, yaw kept), which gives the step
+``(dx_m forward, dy_m left, dyaw_rad)`` of a ``gtsam.Pose2`` / ``MapPose.compose``. With the
+levelled frames ``R_lvl = Ry(pitch) Rx(roll)``, ``M = R_lvl_prev R_rel = Rz(dyaw) R_lvl_cur``
+exactly, so ``dyaw`` is the ZYX yaw of ``M``.
 """
 
 from __future__ import annotations
@@ -21,6 +29,50 @@ class KissConfig:
     deskew: bool = True
     max_points_per_voxel: int = 20
     max_threads: int = 0  # 0 = all cores
+
+
+def _R_level(roll_pitch: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) Ry(pitch) Rx(roll) of (N, 2) (roll, pitch) in rad."""
+    r, p = roll_pitch[:, 0], roll_pitch[:, 1]
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    z, o = np.zeros_like(r), np.ones_like(r)
+    Rx = np.stack([o, z, z, z, cr, -sr, z, sr, cr], -1).reshape(-1, 3, 3)
+    Ry = np.stack([cp, z, sp, z, o, z, -sp, z, cp], -1).reshape(-1, 3, 3)
+    return Ry @ Rx
+
+
+def planar_deltas(
+    T_velo2odom: np.ndarray,
+    T_velo2imu: np.ndarray,
+    roll_pitch: np.ndarray | None = None,
+) -> np.ndarray:
+    """Planar steps ``(N - 1, 3)`` = (dx_m, dy_m, dyaw_rad) between consecutive scan poses.
+
+    ``T_velo2odom`` (N, 4, 4) scan poses from :class:`KissOdometry` (or any odometry of the
+    velodyne frame); ``T_velo2imu`` (4, 4) the calibration; ``roll_pitch`` (N, 2) rad of the
+    IMU per frame (None: level). Vectorised over frames; see the module docstring.
+    """
+    T = np.asarray(T_velo2odom, np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"T_velo2odom must be (N, 4, 4), got {T.shape}")
+    n = len(T)
+    if n < 2:
+        return np.zeros((0, 3))
+    rp = np.zeros((n, 2)) if roll_pitch is None else np.asarray(roll_pitch, np.float64)
+    if rp.shape != (n, 2):
+        raise ValueError(f"roll_pitch must be ({n}, 2), got {rp.shape}")
+    A = np.asarray(T_velo2imu, np.float64)
+    A_inv = np.linalg.inv(A)
+    T_imu = A[None] @ T @ A_inv[None]  # T_imu2odom' of every frame (any fixed odom frame)
+    R0, t0 = T_imu[:-1, :3, :3], T_imu[:-1, :3, 3]
+    R1, t1 = T_imu[1:, :3, :3], T_imu[1:, :3, 3]
+    R_rel = np.swapaxes(R0, -1, -2) @ R1
+    t_rel = np.einsum("nji,nj->ni", R0, t1 - t0)
+    L = _R_level(rp[:-1])
+    M = L @ R_rel
+    d = np.einsum("nij,nj->ni", L, t_rel)
+    dyaw = np.arctan2(M[:, 1, 0], M[:, 0, 0])
+    return np.stack([d[:, 0], d[:, 1], dyaw], -1)
 
 
 def kitti_time_frac(points_xyz: np.ndarray) -> np.ndarray:
