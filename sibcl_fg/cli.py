@@ -52,12 +52,72 @@ def _main(
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("outputs/demo"), help="Output folder."),
+    overrides: list[str] = typer.Argument(
+        None, help="Demo config overrides key=value, e.g. smooth.sample.n_points=2000 seed=302."
+    ),
+    data: Path = typer.Option(
+        Path("data/demo/suburb_301"),
+        "--data",
+        help="Dataset root of the drive; a synthetic world is generated there unless it "
+        "matches (suburb, seed 301, 1 drive, 400 m) or --drive is given.",
+    ),
+    frames: int = typer.Option(300, "--frames", help="Frames of the drive (10 Hz)."),
+    drive: str = typer.Option(
+        None, "--drive", help="<date>_drive_<NNNN>_sync of --data, used as it is (no generation)."
+    ),
+    checkpoint: Path = typer.Option(
+        None, "--checkpoint", help="SIBCL model (default: the bundled one)."
+    ),
+    out: Path = typer.Option(
+        Path("outputs/demo"), "--out", help="Output folder: OUT/<timestamp>/, OUT/latest."
+    ),
 ) -> None:
-    """Run the main job on the embedded synthetic default (what exists of it so far)."""
-    from sibcl_fg.demo import run_demo
+    """The main job: a synthetic drive in an unseen town, localized by KISS-ICP, single-frame
+    SIBCL and their GTSAM fusion (online and offline); prints the comparison table and writes
+    OUT/<timestamp>/ (runs, summary.json, table.csv, plots/, report.html)."""
+    from rich.console import Console
 
-    run_demo(out)
+    from sibcl_fg.demo import load_demo_config, run_demo
+    from sibcl_fg.eval.metrics import print_table
+    from sibcl_fg.eval.runs import print_rows
+
+    cfg = load_demo_config(
+        None,
+        list(overrides or []),
+        data=str(data),
+        frames=frames,
+        drive=drive,
+        checkpoint=str(checkpoint) if checkpoint else None,
+    )
+    summary = run_demo(cfg, out)
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=max(console.width, 200))
+    print_rows(summary["table"]["rows"], summary["title"], summary["caption"], console)
+    print_table({"single-frame SIBCL": summary["table_i"]}, "Table I (single-frame run)", console)
+    wall = summary["wall_s"]
+    typer.echo(
+        f"demo took {wall['total_s']:.0f} s ("
+        + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in wall.items() if k != "total_s")
+        + ")"
+    )
+    typer.echo(f"report: {summary['report']}")
+
+
+@app.command()
+def plot(
+    run: Path = typer.Option(
+        ..., "--run", help="A demo folder (OUT/<timestamp> or OUT/latest) or a smooth folder."
+    ),
+    dpi: float = typer.Option(110.0, "--dpi", help="Resolution of the PNGs."),
+) -> None:
+    """Redraw the plots (RUN/plots/*.png) and RUN/report.html from a saved demo or smooth
+    folder; prints its table."""
+    from sibcl_fg.eval.runs import print_rows, redraw
+
+    res = redraw(run, dpi=dpi)
+    print_rows(res["rows"], res["title"], res["caption"])
+    typer.echo(f"wrote {len(res['plots']) + len(res['frame_plots'])} plots and {res['report']}")
 
 
 @app.command()
@@ -190,6 +250,95 @@ def evaluate(
         init_longitudinal_m=init_longitudinal,
         init_yaw_deg=init_yaw,
     )
+
+
+@app.command()
+def smooth(
+    overrides: list[str] = typer.Argument(
+        None, help="Config overrides key=value, e.g. fusion.fix.cov_scale=4 stop=200."
+    ),
+    data: Path = typer.Option(..., "--data", help="Dataset root (raw_data/ and tiles/)."),
+    drive: str = typer.Option(..., "--drive", help="<date>_drive_<NNNN>_sync."),
+    checkpoint: Path = typer.Option(
+        None, "--checkpoint", help="SIBCL model (default: the bundled one)."
+    ),
+    mode: str = typer.Option("offline", "--mode", help="odometry | single | online | offline."),
+    config: Path = typer.Option(None, "--config", "-c", help="Smooth config YAML."),
+    out: Path = typer.Option(..., "--out", help="Output folder."),
+) -> None:
+    """Sequential localization of one drive: KISS-ICP odometry + SIBCL fixes fused in GTSAM.
+
+    Writes OUT/trajectory.csv, frames.csv, trajectory_kitti.txt, trajectory_tum.txt,
+    summary.json and config.yaml.
+    """
+    import json
+
+    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.pipeline import smooth as run_smooth
+
+    cfg = load_smooth_config(
+        config,
+        list(overrides or []),
+        root=str(data),
+        drive=drive,
+        mode=mode,
+        checkpoint=str(checkpoint) if checkpoint else None,
+    )
+    summary = run_smooth(cfg, out)
+    m = summary["metrics"]
+    typer.echo(
+        json.dumps(
+            {
+                "mode": summary["mode"],
+                "n_frames": summary["n_frames"],
+                "fixes": summary["fixes"],
+                "position_median_m": m["position_m"]["median"],
+                "position_p95_m": m["position_m"]["p95"],
+                "yaw_median_deg": m["yaw_deg"]["median"],
+                "ate_rmse_m": m["ate_rmse_m"],
+                "frames_per_s": summary["frames_per_s"],
+            },
+            indent=2,
+        )
+    )
+
+
+@app.command()
+def drift(
+    gt: Path = typer.Option(..., "--gt", help="Ground-truth trajectory (KITTI or TUM)."),
+    est: list[Path] = typer.Option(..., "--est", help="Estimated trajectory (repeatable)."),
+    align: bool = typer.Option(False, "--align", help="Umeyama-align each estimate first."),
+    fmt: str = typer.Option("auto", "--format", help="auto | kitti | tum."),
+    out: Path = typer.Option(None, "--out", help="Write the JSON report here."),
+) -> None:
+    """Compare KITTI- or TUM-format trajectories (what evo reads): ATE, RPE, drift."""
+    import json
+
+    from sibcl_fg.config import atomic_write_text
+    from sibcl_fg.eval.report import table_markdown
+    from sibcl_fg.eval.trajectory import DRIFT_COLUMNS, drift_report
+
+    report, rows = drift_report(gt, list(est), align=align, fmt=fmt)
+    typer.echo(table_markdown(DRIFT_COLUMNS, rows))
+    if out is not None:
+        atomic_write_text(out, json.dumps(report, indent=2, default=float) + "\n")
+
+
+@app.command()
+def calibrate(
+    run: list[Path] = typer.Option(..., "--run", help="A smooth output folder (repeatable)."),
+    out: Path = typer.Option(..., "--out", help="Calibration JSON (e.g. <checkpoint>_calib.json)."),
+) -> None:
+    """Fit the covariance scale of the SIBCL fixes on smooth runs (mode single, validation
+    drives) so that their NEES is consistent; `smooth` reads it next to the checkpoint."""
+    import json
+
+    from sibcl_fg.config import atomic_write_text
+    from sibcl_fg.pipeline import calibrate_fixes
+
+    result = calibrate_fixes(list(run))
+    atomic_write_text(out, json.dumps(result, indent=2) + "\n")
+    typer.echo(json.dumps(result, indent=2))
 
 
 def main() -> None:

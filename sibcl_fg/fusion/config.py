@@ -1,0 +1,50 @@
+"""Config dataclasses of the GTSAM fusion back end (odometry noise, satellite fixes, iSAM2).
+
+Loaded from YAML by :func:`sibcl_fg.config.from_dict` with strict keys; angles are degrees
+here (I/O) and converted to radians where they are used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class OdomNoiseConfig:
+    """Sigma of one odometry step, in the body frame of the earlier pose (sigmas add up)."""
+
+    sigma_xy_m: float = 0.02  # m, constant part per step
+    sigma_xy_per_m: float = 0.01  # m per m travelled in the step
+    sigma_yaw_deg: float = 0.05  # deg, constant part
+    sigma_yaw_per_deg: float = 0.02  # deg per deg turned
+    sigma_yaw_per_m: float = 0.01  # deg per m travelled
+    cv_sigma_xy_m: float = 2.0  # m, constant-velocity bridge of a missing odometry step
+    cv_sigma_yaw_deg: float = 5.0  # deg, same
+
+
+@dataclass
+class FixConfig:
+    """How per-frame satellite fixes (pose + solver covariance) enter the graph."""
+
+    cov_scale: float = 1.0  # unitless, multiplies the solver covariance (fit with fit_cov_scale)
+    min_sigma_m: float = 0.05  # m, floor of each position sigma
+    min_sigma_yaw_deg: float = 0.1  # deg, floor of the yaw sigma
+    max_sigma_m: float = 5.0  # m, fixes with a larger position sigma are rejected
+    robust: str = "cauchy"  # cauchy | huber | none
+    robust_k: float = 2.0  # sigmas (whitened units), kernel width
+    gate_chi2: float = 16.27  # Mahalanobis^2 gate (chi2 3 dof, 99.9 %), against the prediction
+    gate_max_sigma_m: float = 25.0  # m, no gate while the predicted position sigma is larger
+    # fixes; after this many gated fixes in a row the estimate is taken as lost: fixes then
+    # bypass the gate with a plain Gaussian (not robust) noise model until one passes the gate
+    # again (a re-localization; 0 = never)
+    gate_reset_after: int = 30
+
+
+@dataclass
+class FusionConfig:
+    """The fusion back end: odometry noise, fix handling and iSAM2 settings."""
+
+    odom: OdomNoiseConfig = field(default_factory=OdomNoiseConfig)
+    fix: FixConfig = field(default_factory=FixConfig)
+    isam_relinearize_threshold: float = 0.01  # tangent units (m, rad), iSAM2 relinearisation
+    isam_relinearize_skip: int = 1  # updates between relinearisation checks

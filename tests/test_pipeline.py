@@ -1,0 +1,181 @@
+"""The sequential localizer end to end on the shared small synthetic world (5-frame drives):
+outputs and their formats, the closed loop with a tiny random model, bad input (corrupt scans,
+too short drives), the satellite feature cache and the fix calibration."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sibcl_fg.config import ConfigError
+from sibcl_fg.data.oxts import DataError
+from sibcl_fg.models import ModelConfig, SIBCLModel
+from sibcl_fg.pipeline import (
+    FRAMES_COLUMNS,
+    TRAJECTORY_COLUMNS,
+    SatFeatureCache,
+    calibrate_fixes,
+    load_smooth_config,
+    read_frames_csv,
+    smooth,
+)
+from sibcl_fg.solver.lm import SolverConfig
+
+SMALL_SAMPLE = [
+    "sample.image_size=[208,64]",
+    "sample.n_points=300",
+    "sample.sat_size_px=128",
+    "sat_window_px=256",
+    "sat_window_step_px=128",
+    "progress=false",
+]
+
+
+def _drive(root: Path) -> str:
+    raw = root / "raw_data"
+    date = sorted(p.name for p in raw.iterdir() if p.is_dir())[0]
+    return sorted(p.name for p in (raw / date).iterdir() if p.is_dir())[0]
+
+
+def _tiny_model() -> SIBCLModel:
+    torch.manual_seed(0)
+    cfg = ModelConfig(channels=(16, 16, 8), solver=SolverConfig(iterations=3))
+    return SIBCLModel(cfg).eval()
+
+
+def _cfg(root: Path, mode: str, *extra: str):
+    return load_smooth_config(None, [*SMALL_SAMPLE, *extra], root=str(root), drive=_drive(root),
+                              mode=mode)  # fmt: skip
+
+
+def test_odometry_mode_writes_every_output(synth_root: Path, tmp_path: Path) -> None:
+    from sibcl_fg.eval.trajectory import read_kitti, read_tum
+
+    out = tmp_path / "odo"
+    summary = smooth(_cfg(synth_root, "odometry"), out)
+    n = summary["n_frames"]
+    assert n == 5
+    with open(out / "trajectory.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0].keys()) == TRAJECTORY_COLUMNS
+    assert len(rows) == n and all(r["fix_used"] == "0" for r in rows)
+    # the first frame is the sampled prior, inside the +-10 m box of the truth (lat/lon deg)
+    cols = read_frames_csv(out / "frames.csv")
+    d0 = np.hypot(cols["est_east_m"][0] - cols["gt_east_m"][0],
+                  cols["est_north_m"][0] - cols["gt_north_m"][0])  # fmt: skip
+    assert 0.0 < d0 <= 10.0 * np.sqrt(2) + 1e-6
+    T = read_kitti(out / "trajectory_kitti.txt")
+    t, T2 = read_tum(out / "trajectory_tum.txt")
+    assert T.shape == (n, 4, 4) and T2.shape == (n, 4, 4)
+    np.testing.assert_allclose(T[:, :3, 3], T2[:, :3, 3], atol=1e-5)
+    assert np.all(np.diff(t) > 0)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["fixes"]["used"] == 0 and s["fixes"]["by_status"] == {"no_fix": n}
+    assert set(s["local_frame"]) >= {"lat0", "lon0", "alt0"}
+    assert (out / "config.yaml").is_file()
+    # lat/lon in trajectory.csv is the estimate of the frames.csv metric pose
+    from sibcl_fg.geometry.geodesy import LocalFrame
+
+    lf = LocalFrame(s["local_frame"]["lat0"], s["local_frame"]["lon0"], s["local_frame"]["alt0"])
+    en = lf.to_local(float(rows[2]["lat"]), float(rows[2]["lon"]))
+    assert abs(en[0] - cols["est_east_m"][2]) < 1e-3 and abs(en[1] - cols["est_north_m"][2]) < 1e-3
+
+
+@pytest.mark.parametrize("mode", ["online", "offline", "single"])
+def test_model_modes_run_the_closed_loop(synth_root: Path, tmp_path: Path, mode: str) -> None:
+    out = tmp_path / mode
+    summary = smooth(_cfg(synth_root, mode), out, model=_tiny_model())
+    cols = read_frames_csv(out / "frames.csv")
+    assert len(cols["frame"]) == 5
+    assert set(cols["fix_status"]) <= {"used", "gate", "failed", "cov_too_large", "non_finite",
+                                        "no_fix", "no_coverage"}  # fmt: skip
+    assert np.isfinite(cols["est_east_m"]).all() and np.isfinite(cols["cov_ee"]).all()
+    assert summary["sat_cache"]["windows_computed"] >= 1
+    if mode == "single":
+        # every frame starts from its own sampled prior: the priors are not a smooth path
+        assert summary["metrics_prior"]["position_m"]["median"] > 1.0
+    else:
+        # closed loop: frame k's prior is the estimate of k-1 moved by the odometry step
+        assert summary["timing_ms_per_frame"]["odometry_ms"] > 0
+    if mode == "offline":
+        assert "metrics_online" in summary
+    assert summary["timing_ms_per_frame"]["gafe_ms"] > 0
+
+
+def test_corrupt_scan_is_skipped_and_bridged(synth_root: Path, tmp_path: Path) -> None:
+    root = tmp_path / "world"
+    drive = _drive(synth_root)
+    date = drive.split("_drive_")[0]
+    (root / "raw_data").mkdir(parents=True)
+    shutil.copytree(synth_root / "raw_data" / date, root / "raw_data" / date, symlinks=True)
+    scan = root / "raw_data" / date / drive / "velodyne_points" / "data" / "0000000002.bin"
+    scan.write_bytes(scan.read_bytes()[:1001])  # not a multiple of 16 bytes
+    summary = smooth(_cfg(root, "odometry"), tmp_path / "out")
+    assert summary["n_frames"] == 4
+    assert [f["index"] for f in summary["frames_skipped"]] == [2]
+    assert "0000000002.bin" in summary["frames_skipped"][0]["reason"]
+    assert summary["n_bridged"] == 1
+
+
+def test_too_short_drive_and_bad_config(synth_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="needs >= 2"):
+        smooth(_cfg(synth_root, "odometry", "stop=1"), tmp_path / "x")
+    with pytest.raises(ConfigError, match="mode"):
+        _cfg(synth_root, "sideways")
+    with pytest.raises(ConfigError, match="sat_window_px"):
+        _cfg(synth_root, "online", "sat_window_px=128")
+    with pytest.raises(ConfigError, match="no_such_key"):
+        _cfg(synth_root, "online", "no_such_key=1")
+
+
+def test_sat_cache_crops_on_the_stride_and_reuses_windows(synth_root: Path) -> None:
+    from sibcl_fg.data.satmap import XyzTileMap
+
+    tiles = XyzTileMap(synth_root / "tiles", 18, 2)
+    model = _tiny_model()
+    cache = SatFeatureCache(model, tiles, 256, 128, torch.device("cpu"))
+    world = json.loads((synth_root / "world.json").read_text())
+    lat0 = world["config"]["towns"][0]["origin_lat"]
+    lon0 = world["config"]["towns"][0]["origin_lon"]
+    crop, levels = cache.crop(lat0, lon0, 128)
+    assert crop.size == 128 and len(levels) == 3
+    for (f, a), s in zip(levels, model.cfg.strides, strict=True):
+        assert f.shape[-2:] == (128 // s, 128 // s) and a.shape[-2:] == f.shape[-2:]
+    # the requested point is within one coarse stride of the crop centre
+    u, v = crop.latlon_to_uv(lat0, lon0)
+    assert abs(float(u) - 63.5) <= 16 and abs(float(v) - 63.5) <= 16
+    # its pixels are the tiles' pixels at that place
+    gx0, gy0 = cache.crop_origin(lat0, lon0, 128)
+    np.testing.assert_array_equal(crop.image, tiles.read_window(gx0, gy0, 128, 128))
+    # a nearby crop reuses the window's features
+    crop2, _ = cache.crop(lat0 + 2e-6, lon0, 128)
+    assert cache.computed == 1 and cache.hits == 1
+
+
+def test_calibrate_fixes_recovers_a_known_scale(tmp_path: Path) -> None:
+    from sibcl_fg.pipeline import _csv_text
+
+    rng = np.random.default_rng(0)
+    n = 400
+    C = np.diag([0.04, 0.09, np.radians(0.5) ** 2])
+    err = rng.multivariate_normal(np.zeros(3), 4.0 * C, size=n)  # 4x the reported covariance
+    rows = []
+    for k in range(n):
+        rows.append({
+            "frame": f"{k:010d}", "gt_east_m": 0.0, "gt_north_m": 0.0, "gt_yaw_deg": 0.0,
+            "fix_east_m": err[k, 0], "fix_north_m": err[k, 1],
+            "fix_yaw_deg": np.degrees(err[k, 2]), "fix_status": "used",
+            "fix_cov_ee": C[0, 0], "fix_cov_en": 0.0, "fix_cov_ey": 0.0,
+            "fix_cov_nn": C[1, 1], "fix_cov_ny": 0.0, "fix_cov_yy": C[2, 2],
+        })  # fmt: skip
+    (tmp_path / "frames.csv").write_text(_csv_text(FRAMES_COLUMNS, rows))
+    res = calibrate_fixes([tmp_path])
+    assert 3.2 < res["cov_scale"] < 4.8
+    assert res["n_fixes"] == n
+    assert 1.9 < res["nees_median_scaled"] < 2.9
