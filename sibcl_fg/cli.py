@@ -56,10 +56,11 @@ def demo(
         None, help="Demo config overrides key=value, e.g. smooth.sample.n_points=2000 seed=302."
     ),
     data: Path = typer.Option(
-        Path("data/demo/suburb_301"),
+        None,
         "--data",
-        help="Dataset root of the drive; a synthetic world is generated there unless it "
-        "matches (suburb, seed 301, 1 drive, 400 m) or --drive is given.",
+        help="Dataset root of the drive (default data/demo/<style>_<seed>: "
+        "data/demo/suburb_301); a synthetic world is generated there unless its world.json "
+        "matches (style, seed, 1 drive, size, enough frames) or --drive is given.",
     ),
     frames: int = typer.Option(300, "--frames", help="Frames of the drive (10 Hz)."),
     drive: str = typer.Option(
@@ -84,17 +85,20 @@ def demo(
     cfg = load_demo_config(
         None,
         list(overrides or []),
-        data=str(data),
+        data=str(data) if data else None,
         frames=frames,
         drive=drive,
         checkpoint=str(checkpoint) if checkpoint else None,
     )
     summary = run_demo(cfg, out)
     console = Console()
-    if not console.is_terminal:
-        console = Console(width=max(console.width, 200))
+    if not console.is_terminal:  # a log file or a pipe: do not squeeze the columns
+        console = Console(width=max(console.width, 230))
     print_rows(summary["table"]["rows"], summary["title"], summary["caption"], console)
-    print_table({"single-frame SIBCL": summary["table_i"]}, "Table I (single-frame run)", console)
+    t1 = summary["table_i"]
+    rows = {"noisy prior": t1["initial"], "single-frame SIBCL": t1} if "initial" in t1 else {
+        "single-frame SIBCL": t1}  # fmt: skip
+    print_table(rows, "Table I (single-frame run: per-frame priors +-10 m, +-30 deg)", console)
     wall = summary["wall_s"]
     typer.echo(
         f"demo took {wall['total_s']:.0f} s ("

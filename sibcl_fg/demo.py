@@ -1,67 +1,382 @@
-"""The main job (`sibcl-fg demo`). Until the sequential localizer and the report exist, it runs
-the geometry core on the real KITTI OXTS log when one is at hand and says what is still missing."""
+"""The main job (``sibcl-fg demo``): sequential localization of a synthetic drive in a town no
+model was trained on, compared method by method, with plots and a self-contained report.
+
+Steps (:func:`run_demo`):
+
+1. data: the drive of :attr:`DemoConfig.data` (default ``data/demo/suburb_301``: style
+   suburb, seed 301, one drive, 400 m; the bundled model was trained on seeds 101-106 and
+   evaluated on 201-203). A world whose ``world.json`` matches the config (and has enough
+   frames) is reused, anything else is generated (into a temporary folder, then renamed into
+   place). With :attr:`DemoConfig.drive` set, ``data`` is used as it is, never generated.
+2. the model: built once (the bundled checkpoint or ``checkpoint``) and passed to every run;
+3. ``smooth`` in the modes ``odometry`` (KISS-ICP only), ``single`` (SIBCL on every frame from
+   the paper's sampled +-10 m / +-30 deg priors: the single-frame evaluation on the drive) and
+   ``offline`` (whose online iSAM2 pass, ``metrics_online``, is the online row);
+4. the table (:mod:`sibcl_fg.eval.runs`): noisy prior, KISS-ICP only, single-frame SIBCL,
+   fused online, fused offline; and the paper's Table I of the single-frame run;
+5. per-frame figures (paper Fig. 3 and 4/5) of a few frames, the trajectory, drift and error
+   CDF plots, ``report.html``.
+
+Outputs: ``<out>/<timestamp>/`` with ``config.yaml`` (this config), ``odometry/``,
+``single/``, ``offline/`` (smooth outputs), ``summary.json`` (``"kind": "sibcl-fg demo"``, the
+table, Table I, wall times), ``table.csv``, ``plots/*.png`` (and ``plots/frame_*.npz``, the
+per-frame figures' data) and ``report.html``; ``<out>/latest`` points at the newest run.
+``sibcl-fg plot --run <out>/latest`` redraws the plots and the report from these files.
+"""
 
 from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from sibcl_fg.config import atomic_write_text
+from sibcl_fg.config import (
+    ConfigError,
+    atomic_write_text,
+    deep_merge,
+    from_dict,
+    parse_overrides,
+    save_config,
+    to_dict,
+)
 
 log = logging.getLogger(__name__)
 
-SHARED_OXTS = (
-    Path(__file__).resolve().parents[1]
-    / ".."
-    / "shared"
-    / "data"
-    / "kitti_raw"
-    / "2011_09_26"
-    / "2011_09_26_drive_0001_sync"
-    / "oxts"
-)
+DEMO_DATA_DIR = Path("data/demo")
+"""Where demo worlds are generated: ``data/demo/<style>_<seed>`` (``data/`` is not tracked)."""
+DEFAULT_DATA = DEMO_DATA_DIR / "suburb_301"
+"""The default demo drive's dataset root."""
 
-MISSING = [
-    "the demo drive and the single-frame evaluation in the demo (issue: main job); meanwhile run"
-    " `sibcl-fg synth` and `sibcl-fg evaluate` (README)",
-    "KISS-ICP + GTSAM fusion, `sibcl-fg smooth` (issue: sequential localizer)",
-    "plots and report (issue: main job)",
+
+@dataclass
+class DemoConfig:
+    """What ``sibcl-fg demo`` runs; every field can be set as ``key=value``."""
+
+    data: Path | None = None  # dataset root of the drive; None: data/demo/<style>_<seed>
+    drive: str = ""  # <date>_drive_<NNNN>_sync: use data as it is; "": the generated world's drive
+    style: str = "suburb"  # town style of a generated world
+    seed: int = 301  # world seed (training towns: 101-106, evaluation towns: 201-203)
+    size_m: float = 400.0  # m, side of the generated town core
+    frames: int = 300  # frames of the drive to run (10 Hz)
+    start: int = 0  # first frame index
+    checkpoint: str = ""  # SIBCL model ("" = the bundled default)
+    smooth: dict[str, Any] = field(default_factory=dict)  # SmoothConfig keys for every run
+    frame_figures: int = 3  # frames with per-frame figures
+    plot_dpi: float = 110.0
+    device: str = "auto"  # auto | cpu | cuda
+    progress: bool = True  # progress bars
+
+    def __post_init__(self) -> None:
+        if self.data is None:
+            self.data = DEMO_DATA_DIR / f"{self.style}_{self.seed}"
+        if self.frames < 2:
+            raise ConfigError(f"frames: the sequential localizer needs >= 2, got {self.frames}")
+        if self.start < 0:
+            raise ConfigError(f"start: must be >= 0, got {self.start}")
+        if self.frame_figures < 0:
+            raise ConfigError(f"frame_figures: must be >= 0, got {self.frame_figures}")
+        for key in ("mode", "root", "drive"):
+            if key in self.smooth:
+                raise ConfigError(f"smooth.{key}: set by the demo (use data / drive instead)")
+
+
+def load_demo_config(
+    path: str | Path | None, overrides: list[str] | tuple[str, ...] = (), **fields: Any
+) -> DemoConfig:
+    """Defaults <- YAML ``path`` <- ``fields`` (the command's options) <- ``key=value``."""
+    from sibcl_fg.config import load_yaml
+
+    data: dict[str, Any] = load_yaml(path) if path is not None else {}
+    data = deep_merge(data, {k: v for k, v in fields.items() if v is not None})
+    data = deep_merge(data, parse_overrides(list(overrides)))
+    try:
+        return from_dict(DemoConfig, data)
+    except (ConfigError, TypeError) as err:
+        where = f"{path}: " if path is not None else ""
+        raise ConfigError(f"{where}demo config: {err}") from err
+
+
+# --------------------------------------------------------------------------- data
+def _read_world(root: Path) -> dict[str, Any] | None:
+    try:
+        doc = json.loads((root / "world.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def world_matches(root: str | Path, cfg: DemoConfig) -> bool:
+    """True when ``root/world.json`` is a world of this generator made with the config's
+    style, seed, one drive and size, with at least ``start + frames`` frames."""
+    from sibcl_fg.data.synthetic.export import EXPORT_VERSION
+    from sibcl_fg.data.synthetic.world import GENERATOR_VERSION
+
+    doc = _read_world(Path(root))
+    if doc is None:
+        return False
+    try:
+        cmd = doc["config"]["command"]
+        return (
+            doc.get("generator_version") == GENERATOR_VERSION
+            and doc.get("export_version") == EXPORT_VERSION
+            and cmd.get("style") == cfg.style
+            and int(cmd.get("seed")) == int(cfg.seed)
+            and int(cmd.get("drives")) == 1
+            and float(cmd.get("size_m")) == float(cfg.size_m)
+            and cmd.get("test_style") is None
+            and cmd.get("margin_m") is None
+            and int(cmd.get("frames")) >= cfg.start + cfg.frames
+        )
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
+def _world_drive(doc: dict[str, Any]) -> str:
+    main = next(t for t in doc["towns"] if t.get("role") == "main")
+    return str(main["drives"][-1]["folder"])
+
+
+def _drive_dir(root: Path, drive: str) -> Path:
+    date = drive.split("_drive_")[0]
+    raw = root / "raw_data" if (root / "raw_data").is_dir() else root
+    return raw / date / drive
+
+
+def generate_world(cfg: DemoConfig, root: Path) -> dict[str, Any]:
+    """Generate the demo world into ``<root>.tmp`` and rename it to ``root`` (replacing an
+    old synthetic world there); returns its ``world.json``."""
+    from tqdm import tqdm
+
+    from sibcl_fg.data.synthetic.export import synthesize
+
+    tmp = root.with_name(f".{root.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    n = cfg.start + cfg.frames
+    log.info("generating the demo world (%s, seed %d, %d frames, %.0f m) in %s",
+             cfg.style, cfg.seed, n, cfg.size_m, root)  # fmt: skip
+    bar = tqdm(total=n, unit="frame", desc="synth", disable=None if cfg.progress else True)
+
+    def on_total(total: int) -> None:
+        bar.total = total
+        bar.refresh()
+
+    try:
+        doc = synthesize(tmp, style=cfg.style, seed=cfg.seed, n_drives=1, frames=n,
+                         size_m=cfg.size_m, progress=bar.update, on_total=on_total)  # fmt: skip
+    finally:
+        bar.close()
+    if root.exists():
+        shutil.rmtree(root)
+    root.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(tmp, root)
+    return doc
+
+
+def prepare_data(cfg: DemoConfig) -> tuple[Path, str, dict[str, Any]]:
+    """``(root, drive, info)`` of the demo drive, generated when needed (module docstring).
+    ``info``: ``{"generated": bool, "generate_s": s, "world": "..."}``."""
+    from sibcl_fg.data.oxts import DataError
+
+    root = Path(str(cfg.data))
+    if cfg.drive:
+        if not _drive_dir(root, cfg.drive).is_dir():
+            raise DataError(f"{root}: drive {cfg.drive} not found ({_drive_dir(root, cfg.drive)})")
+        return root, cfg.drive, {"generated": False, "generate_s": 0.0, "world": "given"}
+    if world_matches(root, cfg):
+        doc = _read_world(root)
+        assert doc is not None
+        log.info("reusing the demo world %s", root)
+        return root, _world_drive(doc), {"generated": False, "generate_s": 0.0, "world": "reused"}
+    if root.exists() and any(root.iterdir()) and _read_world(root) is None:
+        raise DataError(
+            f"{root}: exists and is not a synthetic world (no world.json); pass --drive to run "
+            "one of its drives as it is, or choose another --data"
+        )
+    t0 = time.perf_counter()
+    doc = generate_world(cfg, root)
+    info = {"generated": True, "generate_s": time.perf_counter() - t0, "world": "generated"}
+    return root, _world_drive(doc), info
+
+
+# --------------------------------------------------------------------------- model and runs
+def smooth_config(
+    cfg: DemoConfig, root: Path, drive: str, mode: str, checkpoint: Path | None = None
+) -> Any:
+    """The SmoothConfig of one demo run (``cfg.smooth`` plus the demo's drive, mode, frames).
+    ``root`` is made absolute so that ``sibcl-fg plot`` finds the satellite tiles from any
+    working folder."""
+    from sibcl_fg.pipeline import load_smooth_config
+
+    fixed = {
+        "root": str(Path(root).resolve()), "drive": drive, "mode": mode, "start": cfg.start,
+        "stop": cfg.start + cfg.frames, "progress": cfg.progress, "device": cfg.device,
+        "checkpoint": str(checkpoint) if checkpoint is not None else cfg.checkpoint,
+    }  # fmt: skip
+    return load_smooth_config(None, [], **deep_merge(dict(cfg.smooth), fixed))
+
+
+def load_model(cfg: DemoConfig) -> tuple[Any, Path]:
+    """The SIBCL model of ``cfg.checkpoint`` (default: the bundled one) with the overrides
+    ``cfg.smooth["model"]``, in eval mode on ``cfg.device``; and the checkpoint path."""
+    from sibcl_fg.pipeline import load_model as load_smooth_model
+    from sibcl_fg.pipeline import load_smooth_config
+
+    fields = {"checkpoint": cfg.checkpoint, "device": cfg.device,
+              "model": dict(cfg.smooth.get("model") or {})}  # fmt: skip
+    model, path, _ = load_smooth_model(load_smooth_config(None, [], **fields))
+    return model, Path(path)
+
+
+def pick_frames(names: list[str], k: int) -> list[str]:
+    """``k`` frame names spread evenly over the drive (centres of ``k`` equal parts)."""
+    if k <= 0 or not names:
+        return []
+    idx = np.unique(((np.arange(k) + 0.5) * len(names) / k).astype(int))
+    return [names[i] for i in idx]
+
+
+def write_frame_data(
+    model: Any, scfg: Any, root: Path, drive: str, names: list[str], run_dir: Path, progress: bool
+) -> list[Path]:
+    """The per-frame figures' data (``plots/frame_<name>.npz``) of frames ``names`` of the
+    drive, samples from the KITTI-CVL dataset of the world (crop around the GPS position,
+    prior drawn like the single-frame run's: same key and ``sample.init``)."""
+    from tqdm import tqdm
+
+    from sibcl_fg.data.registry import make_dataset
+    from sibcl_fg.eval.frame_figures import frame_figure_data, save_frame_data
+
+    if not names:
+        return []
+    date = drive.split("_drive_")[0]
+    split = atomic_write_text(
+        run_dir / "frame_figures_split.txt", "".join(f"{date}/{drive}/{n}.png\n" for n in names)
+    )
+    layout = "patches" if (root / "satmap").is_dir() else "tiles"
+    dataset = make_dataset("kitti", {
+        "root": str(root), "split": str(split), "layout": layout, "use_split_offsets": False,
+        "sample": to_dict(scfg.sample),
+    })  # fmt: skip
+    out = []
+    for i in tqdm(range(len(dataset)), desc="frame figures", unit="frame",
+                  disable=None if progress else True):  # fmt: skip
+        data = frame_figure_data(model, dataset[i])
+        out.append(save_frame_data(data, run_dir / "plots" / f"frame_{names[i]}.npz"))
+    return out
+
+
+def run_demo(
+    cfg: DemoConfig, out: str | Path = "outputs/demo", model: Any = None
+) -> dict[str, Any]:
+    """Run the demo (module docstring) into a new ``out/<timestamp>/``; returns its summary
+    (also ``summary.json``) with ``"run_dir"``, ``"report"`` and ``"plots"`` added.
+
+    ``model``: an already built SIBCL model (tests pass a small random one; default: load
+    ``cfg.checkpoint`` or the bundled model)."""
+    from sibcl_fg.eval import runs as R
+    from sibcl_fg.outputs import timestamped_dir, update_latest
+    from sibcl_fg.pipeline import smooth
+
+    t_all = time.perf_counter()
+    out = Path(out)
+    wall: dict[str, float] = {}
+    root, drive, data_info = prepare_data(cfg)
+    wall["data_s"] = time.perf_counter() - t_all
+
+    t0 = time.perf_counter()
+    ckpt_path: Path | None = None
+    if model is None:
+        model, ckpt_path = load_model(cfg)
+    model.eval()
+    wall["model_s"] = time.perf_counter() - t0
+
+    run_dir = timestamped_dir(out)  # only now: a run that cannot start leaves no folder
+    save_config(cfg, run_dir)
+    log.info("demo run folder %s", run_dir)
+
+    summaries: dict[str, dict[str, Any]] = {}
+    configs: dict[str, Any] = {}
+    for mode in R.DEMO_MODES:
+        t0 = time.perf_counter()
+        scfg = smooth_config(cfg, root, drive, mode, ckpt_path)
+        configs[mode] = scfg
+        summaries[mode] = smooth(scfg, run_dir / mode, model=None if mode == "odometry" else model,
+                                 checkpoint_path=ckpt_path)  # fmt: skip
+        wall[f"{mode}_s"] = time.perf_counter() - t0
+
+    runs = R.load_demo_runs(run_dir)
+    rows = R.demo_rows(runs)
+    caption = R.demo_caption(runs)
+    tab1 = R.table_i(runs["single"])
+
+    t0 = time.perf_counter()
+    names = pick_frames([str(n) for n in runs["single"].frames["frame"]], cfg.frame_figures)
+    write_frame_data(model, configs["single"], root, drive, names, run_dir, cfg.progress)
+    wall["frame_figures_s"] = time.perf_counter() - t0
+
+    s_single = summaries["single"]
+    n = int(s_single["n_frames"])
+    length = (s_single.get("metrics") or {}).get("length_m") or 0.0
+    ckpt_text = str(ckpt_path) if ckpt_path is not None else "a model passed in (not a file)"
+    data_text = {"generated": f"generated in {data_info['generate_s']:.0f} s",
+                 "reused": "reused", "given": "given"}[data_info["world"]]  # fmt: skip
+    notes = (
+        f"Drive {drive} of {root} ({data_text}): {n} frames, {length:.0f} m. Model: {ckpt_text}. "
+        f"Wall time: data {wall['data_s']:.0f} s, "
+        + ", ".join(f"{m} {wall[f'{m}_s']:.0f} s" for m in R.DEMO_MODES)
+        + "."
+    )
+    summary: dict[str, Any] = {
+        "kind": R.DEMO_KIND,
+        "drive": drive,
+        "root": str(root),
+        "data": data_info,
+        "n_frames": n,
+        "length_m": length,
+        "checkpoint": str(ckpt_path) if ckpt_path is not None else None,
+        "runs": {m: m for m in R.DEMO_MODES},
+        "caption": caption,
+        "notes": notes,
+        "table": {"columns": list(R.TABLE_KEYS), "labels": list(R.TABLE_LABELS), "rows": rows},
+        "table_i": tab1,
+        "frame_figures": names,
+        "wall_s": wall,
+    }
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+    atomic_write_text(run_dir / "table.csv", R.table_csv(rows))
+
+    t0 = time.perf_counter()
+    res = R.redraw(run_dir, dpi=cfg.plot_dpi)
+    wall["plots_s"] = time.perf_counter() - t0
+    wall["total_s"] = time.perf_counter() - t_all
+    plots = [str(p) for p in (*res["plots"], *res["frame_plots"])]
+    summary["plots"] = [str(Path(p).relative_to(run_dir)) for p in plots]
+    summary["wall_s"] = wall
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+    update_latest(out, run_dir)
+    log.info("demo done in %.0f s: %s", wall["total_s"], res["report"])
+    return {**summary, "run_dir": str(run_dir), "report": str(res["report"]), "title": res["title"]}
+
+
+__all__ = [
+    "DEFAULT_DATA",
+    "DEMO_DATA_DIR",
+    "DemoConfig",
+    "generate_world",
+    "load_demo_config",
+    "load_model",
+    "pick_frames",
+    "prepare_data",
+    "run_demo",
+    "smooth_config",
+    "world_matches",
+    "write_frame_data",
 ]
-
-
-def run_demo(out: Path) -> dict:
-    """Run what exists end to end, write `summary.json` under `out/<timestamp>/`."""
-    from sibcl_fg.data.oxts import read_oxts_dir, read_timestamps
-    from sibcl_fg.geometry.geodesy import latlon_to_tile, meters_per_pixel, oxts_to_poses
-
-    run_dir = Path(out) / time.strftime("%Y%m%d-%H%M%S")
-    summary: dict = {"missing": MISSING}
-    if SHARED_OXTS.is_dir():
-        oxts = read_oxts_dir(SHARED_OXTS)
-        stamps = read_timestamps(SHARED_OXTS / "timestamps.txt")
-        T_imu2enu = oxts_to_poses(oxts)
-        steps = np.linalg.norm(np.diff(T_imu2enu[:, :2, 3], axis=0), axis=1)
-        yaw = np.unwrap(np.arctan2(T_imu2enu[:, 1, 0], T_imu2enu[:, 0, 0]))
-        lat0, lon0 = oxts[0, 0], oxts[0, 1]
-        summary["kitti_drive_0001"] = {
-            "frames": int(len(oxts)),
-            "duration_s": float(stamps[-1] - stamps[0]),
-            "path_length_m": float(steps.sum()),
-            "heading_change_deg": float(np.degrees(yaw[-1] - yaw[0])),
-            "meters_per_pixel_z18_s2": float(meters_per_pixel(lat0, 18, 2)),
-            "xyz_tile_z18": [int(v) for v in latlon_to_tile(lat0, lon0, 18)],
-        }
-        log.info("KITTI drive 0001 OXTS: %s", summary["kitti_drive_0001"])
-    else:
-        log.warning("no real KITTI OXTS log at %s: skipping the geometry check", SHARED_OXTS)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
-    print("sibcl-fg demo: geometry check done; still missing from the demo:")
-    for item in MISSING:
-        print(f"  - {item}")
-    print(f"summary written to {run_dir / 'summary.json'}")
-    return summary

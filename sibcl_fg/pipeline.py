@@ -86,6 +86,8 @@ FRAMES_COLUMNS = (
     "err_lateral_m", "err_longitudinal_m", "err_yaw_deg",
     "prior_err_lateral_m", "prior_err_longitudinal_m", "prior_err_yaw_deg",
     "fix_err_lateral_m", "fix_err_longitudinal_m", "fix_err_yaw_deg",
+    "online_east_m", "online_north_m", "online_yaw_deg",
+    "online_err_lateral_m", "online_err_longitudinal_m", "online_err_yaw_deg",
 )  # fmt: skip
 """Columns of ``frames.csv`` (local metric frame of the drive; ``summary.json`` has its origin)."""
 
@@ -375,10 +377,17 @@ def _in_outage(t_rel_s: float, outages: list[list[float]]) -> bool:
     return any(len(w) == 2 and w[0] <= t_rel_s < w[1] for w in outages)
 
 
-def smooth(cfg: SmoothConfig, out_dir: str | Path, model: Any = None) -> dict[str, Any]:
+def smooth(
+    cfg: SmoothConfig,
+    out_dir: str | Path,
+    model: Any = None,
+    checkpoint_path: str | Path | None = None,
+) -> dict[str, Any]:
     """Run the sequential localizer on ``cfg.drive`` (see the module docstring); returns the
     summary dict (also in ``out_dir/summary.json``). ``model``: an already built SIBCL model
-    (default: load ``cfg.checkpoint`` or the bundled one; not needed in ``odometry`` mode)."""
+    (default: load ``cfg.checkpoint`` or the bundled one; not needed in ``odometry`` mode);
+    ``checkpoint_path``: the file it came from (recorded, and where ``calibration: auto``
+    looks for ``<name>_calib.json``)."""
     from tqdm import tqdm
 
     from sibcl_fg.data.kitti import KittiSequence
@@ -405,9 +414,9 @@ def smooth(cfg: SmoothConfig, out_dir: str | Path, model: Any = None) -> dict[st
 
     uses_model = cfg.mode != "odometry"
     device = torch.device("cpu")
-    ckpt_path = None
+    ckpt_path = Path(checkpoint_path) if checkpoint_path is not None else None
     if uses_model and model is None:
-        model, ckpt_path, device = _load_model(cfg)
+        model, ckpt_path, device = load_model(cfg)
     elif uses_model:
         device = next(model.parameters()).device
     calib_info = None
@@ -423,7 +432,8 @@ def smooth(cfg: SmoothConfig, out_dir: str | Path, model: Any = None) -> dict[st
     kiss = KissOdometry(cfg.kiss) if cfg.mode != "single" else None
     T_velo2imu = calib.T_velo2imu
     prior_cov0 = _cov_world_from_box(cfg.sample.init)
-    timing = {k: 0.0 for k in ("load_s", "odometry_s", "sample_s", "gafe_s", "lm_s", "fusion_s")}
+    stages = ("load_s", "odometry_s", "sample_s", "gafe_s", "lm_s", "fusion_s", "batch_s")
+    timing = {k: 0.0 for k in stages}
     states: list[_FrameState] = []
     deltas: list[np.ndarray | None] = []
     dts: list[float] = []
@@ -524,7 +534,7 @@ def smooth(cfg: SmoothConfig, out_dir: str | Path, model: Any = None) -> dict[st
                                     fix_pose, fix_cov, use, initial=online_est)  # fmt: skip
         for s, e, c in zip(states, est, est_cov, strict=True):
             s.est, s.est_cov = e, c
-        timing["fusion_s"] += time.perf_counter() - t0
+        timing["batch_s"] += time.perf_counter() - t0
 
     summary = _write_outputs(cfg, out, states, frame, calib, seq, timing, n_bridged, cache,
                              ckpt_path, online_est, t_all)  # fmt: skip
@@ -642,7 +652,9 @@ def calibrate_fixes(run_dirs: list[str | Path]) -> dict[str, Any]:
     }
 
 
-def _load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
+def load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
+    """The SIBCL model of ``cfg.checkpoint`` (or the bundled one) with ``cfg.model`` overrides,
+    in eval mode on ``cfg.device``: ``(model, checkpoint path, device)``."""
     from sibcl_fg.checkpoint import load_checkpoint, load_state_checked
     from sibcl_fg.evaluate import _model_config, resolve_checkpoint, resolve_device
     from sibcl_fg.models import SIBCLModel
@@ -736,6 +748,8 @@ def _write_outputs(
     err = _errors(est, gt)
     err_prior = _errors(prior, gt)
     err_fix = _errors(fix, gt)
+    online = online_est if cfg.mode == "offline" else np.full_like(est, np.nan)
+    err_online = _errors(online, gt)
     steps = np.linalg.norm(np.diff(gt[:, :2], axis=0), axis=1)
     dist = np.concatenate([[0.0], np.cumsum(steps)])
     lat, lon, _ = frame.to_latlon(np.concatenate([est[:, :2], np.zeros((len(est), 1))], 1))
@@ -770,6 +784,11 @@ def _write_outputs(
             "prior_err_yaw_deg": err_prior[k, 2],
             "fix_err_lateral_m": err_fix[k, 0], "fix_err_longitudinal_m": err_fix[k, 1],
             "fix_err_yaw_deg": err_fix[k, 2],
+            "online_east_m": online[k, 0], "online_north_m": online[k, 1],
+            "online_yaw_deg": math.degrees(online[k, 2]),
+            "online_err_lateral_m": err_online[k, 0],
+            "online_err_longitudinal_m": err_online[k, 1],
+            "online_err_yaw_deg": err_online[k, 2],
         })  # fmt: skip
     atomic_write_text(out / "trajectory.csv", _csv_text(TRAJECTORY_COLUMNS, traj_rows))
     atomic_write_text(out / "frames.csv", _csv_text(FRAMES_COLUMNS, frame_rows))
@@ -840,6 +859,7 @@ __all__ = [
     "calibrate_fixes",
     "calibration_path",
     "fix_errors_and_covariances",
+    "load_model",
     "load_smooth_config",
     "read_frames_csv",
     "smooth",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 import time
@@ -41,10 +40,18 @@ def test_version():
     assert res.stdout.strip() == f"sibcl-fg {__version__}"
 
 
-def test_demo_writes_summary(tmp_path):
-    res = _run("demo", "--out", str(tmp_path / "demo"))
+def test_demo_and_plot_help_list_their_options():
+    # the demo itself runs end to end in tests/test_demo.py (a tiny drive and model)
+    res = _run("demo", "--help")
     assert res.returncode == 0, res.stderr
-    summaries = list((tmp_path / "demo").glob("*/summary.json"))
-    assert len(summaries) == 1
-    summary = json.loads(summaries[0].read_text())
-    assert summary["missing"]
+    for opt in ("--data", "--frames", "--drive", "--checkpoint", "--out"):
+        assert opt in res.stdout
+    res = _run("plot", "--help")
+    assert res.returncode == 0, res.stderr
+    assert "--run" in res.stdout
+
+
+def test_plot_rejects_a_folder_without_results(tmp_path):
+    res = _run("plot", "--run", str(tmp_path))
+    assert res.returncode != 0
+    assert "neither a demo folder" in res.stderr + res.stdout

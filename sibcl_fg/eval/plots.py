@@ -155,8 +155,8 @@ def plot_trajectories(
     for name, xy in tracks.items():
         truth = colours[name] == "black"
         if name in dots:
-            ax.scatter(xy[:, 0], xy[:, 1], s=6.0, color=colours[name], linewidths=0,
-                       alpha=0.8, label=name, zorder=4)  # fmt: skip
+            ax.scatter(xy[:, 0], xy[:, 1], s=12.0, color=colours[name], edgecolors="white",
+                       linewidths=0.3, alpha=0.85, label=name, zorder=4)  # fmt: skip
             continue
         ax.plot(
             xy[:, 0],

@@ -54,6 +54,9 @@ def test_plot_trajectories_with_mosaic_and_ellipses(tmp_path):
     _check_png(path)
     # without a mosaic
     _check_png(plot_trajectories(tmp_path / "plain.png", {"gt": truth}, dpi=DPI))
+    # per-frame values as dots
+    dots = {"truth": truth, "prior": truth + rng.normal(scale=3.0, size=truth.shape)}
+    _check_png(plot_trajectories(tmp_path / "dots.png", dots, markers=["prior"], dpi=DPI))
 
 
 def test_plot_trajectories_rejects_bad_input(tmp_path):

@@ -1,0 +1,652 @@
+"""Results of saved ``sibcl-fg smooth`` runs and demo folders: the comparison table, the plots
+and the self-contained report, all redrawn from the files (``sibcl-fg plot --run DIR``).
+
+A *demo folder* (``sibcl-fg demo``) holds the smooth runs ``odometry/``, ``single/`` and
+``offline/``, ``summary.json`` (``"kind": "sibcl-fg demo"``, the table as JSON),
+``table.csv``, ``config.yaml``, ``plots/`` and ``report.html``. A *smooth folder* holds one
+run (``frames.csv``, ``summary.json``, ``config.yaml``); :func:`redraw` writes its plots to
+``DIR/plots/`` and its report to ``DIR/report.html``.
+
+Methods (rows of the table, lines of the plots):
+
+* ``noisy prior``: the paper's prior sampled per frame (+-10 m, +-30 deg) of the single run;
+* ``KISS-ICP only``: mode odometry (dead reckoning from frame 0's prior);
+* ``single-frame SIBCL``: mode single (the fix; the prior where the solver failed);
+* ``fused online``: the online iSAM2 pass of the offline run (its ``metrics_online``: the
+  same as mode online; its per-frame estimates are the ``online_*`` columns of frames.csv);
+* ``fused offline``: mode offline (batch smoothing after the online pass).
+
+Errors are those of ``frames.csv``: the IMU pose in the truth's axes (lateral, longitudinal
+m; yaw deg); positions are (east, north) m of the drive's local frame (``summary.json``
+``local_frame``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+DEMO_KIND = "sibcl-fg demo"
+"""``summary.json["kind"]`` of a demo folder."""
+DEMO_MODES: tuple[str, ...] = ("odometry", "single", "offline")
+"""The smooth modes the demo runs; each in the subfolder of its name."""
+METHODS: dict[str, str] = {
+    "prior": "noisy prior",
+    "odometry": "KISS-ICP only",
+    "single": "single-frame SIBCL",
+    "online": "fused online",
+    "offline": "fused offline",
+    "fixes": "SIBCL fixes",
+}
+"""Display names of the methods."""
+TIMING_STAGES: tuple[str, ...] = (
+    "load", "odometry", "sample", "gafe", "lm", "fusion", "batch", "total",
+)  # fmt: skip
+"""Stages of ``summary.json["timing_ms_per_frame"]`` (``<stage>_ms``)."""
+TABLE_KEYS: tuple[str, ...] = (
+    "method",
+    "lateral_median_m", "lateral_p95_m",
+    "longitudinal_median_m", "longitudinal_p95_m",
+    "yaw_median_deg", "yaw_p95_deg",
+    "ate_rmse_m", "drift_m_per_100m",
+    "fixes_used", "fixes_rejected",
+    *(f"{s}_ms" for s in TIMING_STAGES),
+)  # fmt: skip
+"""Keys of a table row (``table.csv`` header, ``summary.json["table"]["rows"]``)."""
+TABLE_LABELS: tuple[str, ...] = (
+    "method",
+    "lat med m", "lat p95 m", "lon med m", "lon p95 m", "yaw med deg", "yaw p95 deg",
+    "ATE m", "drift m/100m", "fixes used", "fixes rejected",
+    "load ms", "odom ms", "sample ms", "GaFE ms", "LM ms", "fusion ms", "batch ms", "total ms",
+)  # fmt: skip
+"""Display labels of :data:`TABLE_KEYS` (times: ms per frame)."""
+
+
+# --------------------------------------------------------------------------- loading
+@dataclass
+class Run:
+    """One saved smooth run."""
+
+    path: Path
+    summary: dict[str, Any]
+    frames: dict[str, np.ndarray]  # frames.csv columns (pipeline.read_frames_csv)
+    config: dict[str, Any]  # config.yaml ({} when missing)
+
+    @property
+    def mode(self) -> str:
+        return str(self.summary.get("mode", ""))
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """``summary.json``, ``frames.csv`` and ``config.yaml`` of a smooth output folder."""
+    import yaml
+
+    from sibcl_fg.data.oxts import DataError
+    from sibcl_fg.pipeline import read_frames_csv
+
+    d = Path(run_dir)
+    try:
+        summary = json.loads((d / "summary.json").read_text())
+    except (OSError, ValueError) as err:
+        raise DataError(f"{d}: not a smooth output folder (summary.json: {err})") from err
+    frames = read_frames_csv(d / "frames.csv")
+    config: dict[str, Any] = {}
+    if (d / "config.yaml").is_file():
+        config = yaml.safe_load((d / "config.yaml").read_text()) or {}
+    return Run(d, summary, frames, config)
+
+
+def is_demo_folder(path: str | Path) -> bool:
+    """True for a folder written by ``sibcl-fg demo`` (its summary.json says so)."""
+    p = Path(path) / "summary.json"
+    if not p.is_file():
+        return False
+    try:
+        return json.loads(p.read_text()).get("kind") == DEMO_KIND
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def load_demo_runs(demo_dir: str | Path) -> dict[str, Run]:
+    """The runs of a demo folder that exist, by mode."""
+    d = Path(demo_dir)
+    return {m: load_run(d / m) for m in DEMO_MODES if (d / m / "frames.csv").is_file()}
+
+
+# --------------------------------------------------------------------------- the table
+def _stat(metrics: Mapping[str, Any] | None, axis: str, key: str) -> float | None:
+    if not metrics or not isinstance(metrics.get(axis), Mapping):
+        return None
+    v = metrics[axis].get(key)
+    return None if v is None else float(v)
+
+
+def method_row(
+    method: str,
+    metrics: Mapping[str, Any] | None,
+    summary: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """One table row (:data:`TABLE_KEYS`) from ``trajectory_metrics`` output; fix counts and
+    times per stage from the run's ``summary`` when given (None otherwise)."""
+    m = metrics or {}
+    row: dict[str, Any] = {"method": method}
+    for axis, unit in (("lateral", "m"), ("longitudinal", "m"), ("yaw", "deg")):
+        row[f"{axis}_median_{unit}"] = _stat(m, f"{axis}_{unit}", "median")
+        row[f"{axis}_p95_{unit}"] = _stat(m, f"{axis}_{unit}", "p95")
+    row["ate_rmse_m"] = m.get("ate_rmse_m")
+    row["drift_m_per_100m"] = m.get("drift_m_per_100m")
+    fixes = (summary or {}).get("fixes") or {}
+    row["fixes_used"] = fixes.get("used")
+    row["fixes_rejected"] = fixes.get("rejected")
+    timing = (summary or {}).get("timing_ms_per_frame") or {}
+    for s in TIMING_STAGES:
+        v = timing.get(f"{s}_ms")
+        row[f"{s}_ms"] = None if v is None else float(v)
+    return row
+
+
+def demo_rows(runs: Mapping[str, Run]) -> list[dict[str, Any]]:
+    """The demo's rows: noisy prior, KISS-ICP only, single-frame SIBCL, fused online, fused
+    offline (those whose run exists)."""
+    rows = []
+    if "single" in runs:
+        rows.append(method_row(METHODS["prior"], runs["single"].summary.get("metrics_prior")))
+    if "odometry" in runs:
+        s = runs["odometry"].summary
+        rows.append(method_row(METHODS["odometry"], s.get("metrics"), {
+            "timing_ms_per_frame": s.get("timing_ms_per_frame")}))  # fmt: skip
+    if "single" in runs:
+        s = runs["single"].summary
+        rows.append(method_row(METHODS["single"], s.get("metrics"), s))
+    if "offline" in runs:
+        s = runs["offline"].summary
+        if s.get("metrics_online") is not None:
+            rows.append(method_row(METHODS["online"], s["metrics_online"], s))
+        rows.append(method_row(METHODS["offline"], s.get("metrics"), s))
+    return rows
+
+
+def run_rows(run: Run) -> list[dict[str, Any]]:
+    """The rows of one smooth run: its prior (mode single) or its fixes (online / offline),
+    the online pass (offline) and the run itself."""
+    s, mode = run.summary, run.mode
+    rows = []
+    if mode == "single":
+        rows.append(method_row(METHODS["prior"], s.get("metrics_prior")))
+    elif mode in ("online", "offline"):
+        rows.append(method_row(METHODS["fixes"], s.get("metrics_fixes")))
+    if mode == "offline" and s.get("metrics_online") is not None:
+        rows.append(method_row(METHODS["online"], s["metrics_online"], s))
+    if mode == "odometry":
+        rows.append(method_row(METHODS["odometry"], s.get("metrics"), {
+            "timing_ms_per_frame": s.get("timing_ms_per_frame")}))  # fmt: skip
+    else:
+        rows.append(method_row(METHODS.get(mode, mode), s.get("metrics"), s))
+    return rows
+
+
+def demo_caption(runs: Mapping[str, Run], demo: bool = True) -> str:
+    """What the table shows (frames, length and, for the demo, where each row comes from)."""
+    any_run = next(iter(runs.values()), None)
+    s = any_run.summary if any_run is not None else {}
+    m = s.get("metrics") or {}
+    n, length = s.get("n_frames"), m.get("length_m")
+    where = f"{s.get('drive', '?')}: {n} frames, {length or 0.0:.0f} m. " if any_run else ""
+    text = (
+        f"{where}Errors of the IMU pose in the truth's axes (median and 95th percentile of "
+        "|error|), ATE = position RMSE, drift = slope of the position error against the "
+        "distance travelled (m per 100 m), times in ms per frame by stage."
+    )
+    if demo:
+        text += (
+            " Noisy prior: the paper's prior sampled per frame (+-10 m, +-30 deg) of the "
+            "single-frame run. Fused online: the online iSAM2 pass of the offline run "
+            "(metrics_online, identical to mode online); its fixes and times are those of the "
+            "offline run (the batch smoothing is timed apart, as batch)."
+        )
+    return text
+
+
+def table_i(run: Run) -> dict[str, Any]:
+    """The paper's Table I metrics (``sibcl_fg.eval.metrics.metrics_dict``: medians, recalls
+    at 0.25/0.5/1/2 m and 1/2/4 deg) of a run's frames.csv errors; ``initial`` holds the
+    prior's, ``n_failed`` counts the frames without a used fix."""
+    from sibcl_fg.eval.metrics import metrics_dict
+
+    c = run.frames
+    n = len(c["frame"])
+    timing = run.summary.get("timing_ms_per_frame") or {}
+
+    def per_frame(key: str) -> np.ndarray | None:
+        v = timing.get(key)
+        return None if v is None else np.full(n, float(v))
+
+    return metrics_dict(
+        c["err_lateral_m"],
+        c["err_longitudinal_m"],
+        c["err_yaw_deg"],
+        failed=np.asarray(c["fix_status"]) != "used",
+        gafe_ms=per_frame("gafe_ms"),
+        lm_ms=per_frame("lm_ms"),
+        init_lateral=c["prior_err_lateral_m"],
+        init_longitudinal=c["prior_err_longitudinal_m"],
+        init_yaw_deg=c["prior_err_yaw_deg"],
+    )
+
+
+def table_i_rows(metrics: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Columns and rows (noisy prior, single-frame SIBCL) of the Table I section."""
+    from sibcl_fg.eval.metrics import table_cells, table_header
+
+    columns = [c.strip() for c in table_header().splitlines()[0].strip().strip("|").split("|")]
+    rows = []
+    if metrics.get("initial"):
+        rows.append([METHODS["prior"], *table_cells(metrics["initial"])])
+    rows.append([METHODS["single"], *table_cells(metrics)])
+    return columns, rows
+
+
+def table_csv(rows: Sequence[Mapping[str, Any]]) -> str:
+    """``table.csv`` text: header :data:`TABLE_KEYS`, empty cells for missing values."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(TABLE_KEYS)
+    for r in rows:
+        cells = []
+        for k in TABLE_KEYS:
+            v = r.get(k)
+            if v is None or (isinstance(v, float) and not math.isfinite(v)):
+                cells.append("")
+            elif isinstance(v, float):
+                cells.append(f"{v:.6g}")
+            else:
+                cells.append(str(v))
+        w.writerow(cells)
+    return buf.getvalue()
+
+
+def table_cells_of(rows: Sequence[Mapping[str, Any]]) -> list[list[Any]]:
+    """Rows as lists in :data:`TABLE_KEYS` order (for the report)."""
+    return [[r.get(k) for k in TABLE_KEYS] for r in rows]
+
+
+def print_rows(
+    rows: Sequence[Mapping[str, Any]],
+    title: str = "sibcl-fg demo",
+    caption: str = "",
+    console: Any = None,
+) -> Any:
+    """Print the rows as one rich table (returns it)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from sibcl_fg.eval.report import format_cell
+
+    table = Table(title=title, caption=caption or None, caption_justify="left")
+    for i, label in enumerate(TABLE_LABELS):
+        table.add_column(label, justify="left" if i == 0 else "right", no_wrap=i == 0)
+    for r in rows:
+        table.add_row(*(format_cell(r.get(k)) for k in TABLE_KEYS))
+    if console is None:
+        console = Console()
+        if not console.is_terminal:  # a log file or a pipe: do not squeeze the 18 columns
+            console = Console(width=max(console.width, 200))
+    console.print(table)
+    return table
+
+
+# --------------------------------------------------------------------------- tracks
+@dataclass
+class Track:
+    """One method's per-frame positions and errors."""
+
+    name: str
+    east_north_m: np.ndarray  # (N, 2)
+    dist_m: np.ndarray  # (N,) distance travelled by the truth
+    errors: dict[str, np.ndarray]  # "lateral", "longitudinal" (m), "yaw" (deg), signed
+    position_error_m: np.ndarray  # (N,)
+    cov_en_m2: np.ndarray | None = None  # (N, 2, 2) position covariance of the estimate
+    dots: bool = False  # per-frame independent values: drawn as dots on the map
+
+
+def track_of(run: Run, which: str, name: str, dots: bool = False, cov: bool = False) -> Track:
+    """A track from a run's frames.csv: ``which`` = ``est``, ``prior``, ``fix`` or ``online``
+    (the online pass of an offline run)."""
+    c = run.frames
+    pre = {"est": "", "prior": "prior_", "fix": "fix_", "online": "online_"}[which]
+    xy = np.stack([c[f"{which}_east_m"], c[f"{which}_north_m"]], -1)
+    gt = np.stack([c["gt_east_m"], c["gt_north_m"]], -1)
+    cov_en = None
+    if cov:
+        cov_en = np.stack([
+            np.stack([c["cov_ee"], c["cov_en"]], -1),
+            np.stack([c["cov_en"], c["cov_nn"]], -1),
+        ], -2)  # fmt: skip
+    return Track(
+        name=name,
+        east_north_m=xy,
+        dist_m=np.asarray(c["dist_m"], np.float64),
+        errors={
+            "lateral": c[f"{pre}err_lateral_m"],
+            "longitudinal": c[f"{pre}err_longitudinal_m"],
+            "yaw": c[f"{pre}err_yaw_deg"],
+        },
+        position_error_m=np.linalg.norm(xy - gt, axis=1),
+        cov_en_m2=cov_en,
+        dots=dots,
+    )
+
+
+def truth_of(run: Run) -> np.ndarray:
+    """(N, 2) true (east, north) m of a run."""
+    return np.stack([run.frames["gt_east_m"], run.frames["gt_north_m"]], -1)
+
+
+def demo_tracks(runs: Mapping[str, Run]) -> list[Track]:
+    """noisy prior and single-frame SIBCL (dots), KISS-ICP only, fused offline (with its
+    covariances), for the runs that exist."""
+    tracks = []
+    if "single" in runs:
+        tracks.append(track_of(runs["single"], "prior", METHODS["prior"], dots=True))
+    if "odometry" in runs:
+        tracks.append(track_of(runs["odometry"], "est", METHODS["odometry"]))
+    if "single" in runs:
+        tracks.append(track_of(runs["single"], "est", METHODS["single"], dots=True))
+    if "offline" in runs:
+        off = runs["offline"]
+        if "online_east_m" in off.frames and np.isfinite(off.frames["online_east_m"]).any():
+            tracks.append(track_of(off, "online", METHODS["online"]))
+        tracks.append(track_of(off, "est", METHODS["offline"], cov=True))
+    return tracks
+
+
+def run_tracks(run: Run) -> list[Track]:
+    """The tracks of one smooth run: its sampled prior (mode single) or its fixes (modes with
+    fusion), then its estimate (with covariances for online / offline)."""
+    mode = run.mode
+    tracks = []
+    if mode == "single":
+        tracks.append(track_of(run, "prior", METHODS["prior"], dots=True))
+    elif mode in ("online", "offline") and np.isfinite(run.frames["fix_east_m"]).any():
+        tracks.append(track_of(run, "fix", METHODS["fixes"], dots=True))
+    tracks.append(track_of(run, "est", METHODS.get(mode, mode), dots=mode == "single",
+                           cov=mode in ("online", "offline")))  # fmt: skip
+    return tracks
+
+
+# --------------------------------------------------------------------------- satellite
+def satellite_mosaic(
+    run: Run,
+    east_north_m: np.ndarray,
+    margin_m: float = 40.0,
+    max_px: int = 2000,
+) -> tuple[np.ndarray, tuple[float, float, float, float]] | None:
+    """The satellite tiles of the run (``config.yaml``: ``root``/``sat_tiles``, zoom, scale)
+    under the bounding box of ``east_north_m`` plus ``margin_m``, as ``(image, extent)``
+    with ``extent = (east_min, east_max, north_min, north_max)`` m in the run's local frame;
+    subsampled to at most ``max_px`` per side. None (with a warning) without tiles."""
+    from sibcl_fg.data.oxts import DataError
+    from sibcl_fg.data.satmap import XyzTileMap
+    from sibcl_fg.geometry.geodesy import LocalFrame
+
+    cfg, lf = run.config, run.summary.get("local_frame") or {}
+    pts = np.asarray(east_north_m, np.float64).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not pts.size or not {"lat0", "lon0"} <= set(lf):
+        return None
+    zoom, scale = int(cfg.get("sat_zoom", 18)), int(cfg.get("sat_scale", 2))
+    tiles_root = Path(str(cfg.get("root", "."))) / str(cfg.get("sat_tiles", "tiles"))
+    frame = LocalFrame(lf["lat0"], lf["lon0"], lf.get("alt0", 0.0), lf.get("scale"))
+    lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
+    px, py = frame.to_pixel(np.array([[lo[0], hi[1]], [hi[0], lo[1]]]), zoom, scale)
+    gx0, gy0 = math.floor(float(px[0])), math.floor(float(py[0]))
+    w, h = math.ceil(float(px[1])) - gx0, math.ceil(float(py[1])) - gy0
+    step = max(1, math.ceil(max(w, h) / max_px))
+    if w * h > 64e6:
+        log.warning("satellite mosaic %d x %d px is too large: drawing without it", w, h)
+        return None
+    try:
+        img = XyzTileMap(tiles_root, zoom, scale).read_window(gx0, gy0, w, h, fill_missing=True)
+    except (DataError, OSError) as err:
+        log.warning("no satellite mosaic under the trajectories (%s)", err)
+        return None
+    img = img[::step, ::step]
+    e0, n1 = frame.from_pixel(gx0, gy0, zoom, scale)
+    e1, n0 = frame.from_pixel(gx0 + img.shape[1] * step, gy0 + img.shape[0] * step, zoom, scale)
+    return img, (float(e0), float(e1), float(n0), float(n1))
+
+
+# --------------------------------------------------------------------------- plots
+def plot_tracks_map(
+    out_path: str | Path,
+    truth_east_north_m: np.ndarray,
+    tracks: Sequence[Track],
+    mosaic: tuple[np.ndarray, tuple[float, float, float, float]] | None = None,
+    title: str = "",
+    dpi: float = 110,
+) -> Path:
+    """Truth and tracks over the satellite mosaic, with the 2-sigma position ellipses of the
+    tracks that have covariances (about 30 per track)."""
+    from sibcl_fg.eval.plots import plot_trajectories
+
+    trajectories = {"truth": truth_east_north_m, **{t.name: t.east_north_m for t in tracks}}
+    ellipses = {t.name: t.cov_en_m2 for t in tracks if t.cov_en_m2 is not None}
+    n = max(len(truth_east_north_m), 1)
+    img, extent = mosaic if mosaic is not None else (None, None)
+    return plot_trajectories(
+        out_path,
+        trajectories,
+        mosaic=img,
+        mosaic_extent_m=extent,
+        ellipses=ellipses,
+        ellipse_every=max(1, n // 30),
+        title=title,
+        dpi=dpi,
+        markers=[t.name for t in tracks if t.dots],
+    )
+
+
+def plot_tracks_drift(
+    out_path: str | Path, tracks: Sequence[Track], title: str = "", dpi: float = 110
+) -> Path:
+    """Position error against distance travelled, one line per track (logarithmic error
+    axis when the methods differ by more than 20x)."""
+    from sibcl_fg.eval.plots import plot_error_vs_distance
+
+    finite = [t.position_error_m[np.isfinite(t.position_error_m)] for t in tracks]
+    meds = [float(np.median(e)) for e in finite if e.size and np.median(e) > 0]
+    log_y = bool(meds) and max(meds) / min(meds) > 20.0
+    errors = {t.name: (t.dist_m, t.position_error_m) for t in tracks}
+    return plot_error_vs_distance(out_path, np.zeros(0), errors, title=title, log_y=log_y, dpi=dpi)
+
+
+def plot_tracks_cdfs(
+    out_path: str | Path, tracks: Sequence[Track], title: str = "", dpi: float = 110
+) -> Path:
+    """CDFs of |lateral|, |longitudinal| and |yaw| errors per track."""
+    from sibcl_fg.eval.plots import plot_error_cdfs
+
+    return plot_error_cdfs(out_path, {t.name: t.errors for t in tracks}, title=title, dpi=dpi)
+
+
+def plot_runs(
+    truth_run: Run, tracks: Sequence[Track], plots_dir: str | Path, title: str, dpi: float = 110
+) -> list[Path]:
+    """``trajectories.png``, ``drift.png`` and ``error_cdfs.png`` into ``plots_dir``."""
+    plots_dir = Path(plots_dir)
+    truth = truth_of(truth_run)
+    all_xy = np.concatenate([truth, *(t.east_north_m for t in tracks)])
+    # the mosaic covers the truth and what stays near it (a diverged track is not worth a
+    # giant image); the view is still every track's bounding box
+    finite = all_xy[np.all(np.isfinite(all_xy), axis=1)]
+    lo, hi = truth.min(0) - 200.0, truth.max(0) + 200.0
+    near = finite[np.all((finite >= lo) & (finite <= hi), axis=1)]
+    mosaic = satellite_mosaic(truth_run, near)
+    return [
+        plot_tracks_map(
+            plots_dir / "trajectories.png",
+            truth,
+            tracks,
+            mosaic,
+            title=f"{title}: trajectories",
+            dpi=dpi,
+        ),  # fmt: skip
+        plot_tracks_drift(plots_dir / "drift.png", tracks, title=f"{title}: drift", dpi=dpi),
+        plot_tracks_cdfs(plots_dir / "error_cdfs.png", tracks, title=f"{title}: errors", dpi=dpi),
+    ]
+
+
+def redraw_frame_figures(plots_dir: str | Path, dpi: float = 110) -> list[Path]:
+    """Redraw the per-frame figures from every ``frame_*.npz`` in ``plots_dir``."""
+    from sibcl_fg.eval.frame_figures import draw_frame_figures, load_frame_data
+
+    out: list[Path] = []
+    for npz in sorted(Path(plots_dir).glob("frame_*.npz")):
+        out += draw_frame_figures(load_frame_data(npz), plots_dir, npz.stem, dpi=dpi)
+    return out
+
+
+# --------------------------------------------------------------------------- report
+_PLOT_HEADINGS = {
+    "trajectories.png": "Trajectories on the satellite mosaic",
+    "drift.png": "Drift: error versus distance travelled",
+    "error_cdfs.png": "Error distributions",
+}
+_PLOT_TEXT = {
+    "trajectories.png": "Trajectories over the satellite mosaic (local metres): truth (black), "
+    "the per-frame noisy priors and single-frame SIBCL estimates (dots), KISS-ICP dead "
+    "reckoning and the fused trajectory with its 2-sigma position ellipses.",
+    "drift.png": "Drift analysis: position error against the distance travelled.",
+    "error_cdfs.png": "Cumulative distributions of |lateral|, |longitudinal| and |yaw| errors "
+    "(dotted: the Table I thresholds).",
+}
+
+
+def write_run_report(
+    run_dir: str | Path,
+    title: str,
+    rows: Sequence[Mapping[str, Any]],
+    caption: str,
+    plots: Sequence[Path],
+    frame_plots: Sequence[Path],
+    table_i_metrics: Mapping[str, Any] | None = None,
+    notes: str = "",
+) -> Path:
+    """``run_dir/report.html``: the table, Table I, the plots and the per-frame figures."""
+    from sibcl_fg.eval.report import write_report
+
+    run_dir = Path(run_dir)
+    sections: list[dict[str, Any]] = [{
+        "heading": "Summary",
+        "text": (notes + "\n\n" + caption).strip(),
+        "table": {"columns": list(TABLE_LABELS), "rows": table_cells_of(rows)},
+    }]  # fmt: skip
+    if table_i_metrics is not None:
+        cols, trows = table_i_rows(table_i_metrics)
+        sections.append({
+            "heading": "Single-frame evaluation (paper Table I)",
+            "text": "Medians and recalls (% of frames within 0.25 / 0.5 / 1 / 2 m and "
+            "1 / 2 / 4 deg) of the single-frame run's errors (IMU pose, truth's axes), and of "
+            "its sampled priors.",
+            "table": {"columns": cols, "rows": trows},
+        })  # fmt: skip
+    for p in plots:
+        heading = _PLOT_HEADINGS.get(p.name, p.stem.replace("_", " ").capitalize())
+        sections.append({"heading": heading, "text": _PLOT_TEXT.get(p.name, ""), "images": [p]})
+    if frame_plots:
+        sections.append({
+            "heading": "Frames",
+            "text": "Per frame: LiDAR points on the satellite crop at the initial (red), true "
+            "(green) and estimated (blue) poses with the LM iterates (yellow; paper Fig. 4/5), "
+            "and the GaFE attention maps of both views (paper Fig. 3). Crop around the GPS "
+            "position, prior as in the single-frame run.",
+            "images": list(frame_plots),
+        })  # fmt: skip
+    cfg = run_dir / "config.yaml"
+    if cfg.is_file():
+        sections.append({"heading": "Configuration", "text": cfg.read_text()})
+    return write_report(run_dir / "report.html", title, sections)
+
+
+def redraw(run_dir: str | Path, dpi: float = 110) -> dict[str, Any]:
+    """Redraw the plots and the report of a demo folder or of one smooth folder from its
+    files. Returns ``{"kind", "title", "caption", "rows", "table_i", "plots", "frame_plots",
+    "report"}`` (``table_i``: the Table I metrics of the single-frame run, or None)."""
+    from sibcl_fg.data.oxts import DataError
+
+    d = Path(run_dir)
+    plots_dir = d / "plots"
+    if is_demo_folder(d):
+        summary = json.loads((d / "summary.json").read_text())
+        runs = load_demo_runs(d)
+        if not runs:
+            raise DataError(f"{d}: demo folder without any run ({', '.join(DEMO_MODES)})")
+        truth_run = runs.get("offline") or runs.get("single") or next(iter(runs.values()))
+        rows = summary.get("table", {}).get("rows") or demo_rows(runs)
+        caption = summary.get("caption") or demo_caption(runs)
+        tim = summary.get("table_i") or (table_i(runs["single"]) if "single" in runs else None)
+        title = f"sibcl-fg demo: {truth_run.summary.get('drive', d.name)}"
+        plots = plot_runs(truth_run, demo_tracks(runs), plots_dir, title, dpi)
+        notes = summary.get("notes", "")
+        kind = "demo"
+    elif (d / "frames.csv").is_file():
+        run = load_run(d)
+        rows = run_rows(run)
+        caption = demo_caption({run.mode: run}, demo=False)
+        tim = table_i(run) if run.mode == "single" else None
+        title = f"sibcl-fg smooth ({run.mode}): {run.summary.get('drive', d.name)}"
+        plots = plot_runs(run, run_tracks(run), plots_dir, title, dpi)
+        notes, kind = "", "smooth"
+    else:
+        raise DataError(f"{d}: neither a demo folder (summary.json of kind {DEMO_KIND!r}) nor a "
+                        "smooth output folder (frames.csv)")  # fmt: skip
+    frame_plots = redraw_frame_figures(plots_dir, dpi)
+    report = write_run_report(d, title, rows, caption, plots, frame_plots, tim, notes)
+    return {"kind": kind, "title": title, "caption": caption, "rows": rows, "table_i": tim,
+            "plots": plots, "frame_plots": frame_plots, "report": report}  # fmt: skip
+
+
+__all__ = [
+    "DEMO_KIND",
+    "DEMO_MODES",
+    "METHODS",
+    "TABLE_KEYS",
+    "TABLE_LABELS",
+    "TIMING_STAGES",
+    "Run",
+    "Track",
+    "demo_caption",
+    "demo_rows",
+    "demo_tracks",
+    "is_demo_folder",
+    "load_demo_runs",
+    "load_run",
+    "method_row",
+    "plot_runs",
+    "plot_tracks_cdfs",
+    "plot_tracks_drift",
+    "plot_tracks_map",
+    "print_rows",
+    "redraw",
+    "redraw_frame_figures",
+    "run_rows",
+    "run_tracks",
+    "satellite_mosaic",
+    "table_csv",
+    "table_i",
+    "table_i_rows",
+    "track_of",
+    "truth_of",
+    "write_run_report",
+]
