@@ -18,7 +18,15 @@ import torch
 import yaml
 
 from sibcl_fg.checkpoint import load_checkpoint
-from sibcl_fg.config import atomic_write_bytes, atomic_write_text
+from sibcl_fg.config import (
+    atomic_write_bytes,
+    atomic_write_text,
+    deep_merge,
+    from_dict,
+    parse_overrides,
+    to_dict,
+)
+from sibcl_fg.models import ModelConfig
 
 ASSETS = Path(__file__).resolve().parents[1] / "sibcl_fg" / "assets"
 
@@ -28,9 +36,19 @@ def main() -> None:
     ap.add_argument("checkpoint", type=Path)
     ap.add_argument("--eval", nargs="*", default=[], help="NAME=path/to/metrics.json")
     ap.add_argument("--name", default="sibcl_default")
+    ap.add_argument(
+        "--model",
+        nargs="*",
+        default=["solver.iterations=20"],
+        help="test-time overrides of the stored model config (default: the paper's 20 LM "
+        "iterations a level; training used fewer)",
+    )
     args = ap.parse_args()
     ckpt = load_checkpoint(args.checkpoint)
     bundle = {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng")}
+    # the model config a user of the bundle gets (checked against the weights on load)
+    model_cfg = deep_merge(dict(bundle["model_config"]), parse_overrides(args.model))
+    bundle["model_config"] = to_dict(from_dict(ModelConfig, model_cfg, prefix="model"))
     bundle["extra"] = {**dict(bundle.get("extra") or {}), "bundled_from": str(args.checkpoint)}
     buf = io.BytesIO()
     torch.save(bundle, buf)

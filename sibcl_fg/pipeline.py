@@ -27,7 +27,8 @@ yaw of the OXTS/IMU frame, heading convention of the packets), ``frames.csv`` (p
 truth, prior, fix, decision and errors in the drive's local metric frame, for the plots),
 ``trajectory_kitti.txt`` and ``trajectory_tum.txt`` (camera image_02 poses in the local frame
 whose origin is in ``summary.json``; height, roll and pitch are the IMU's, they are not
-estimated), ``summary.json`` (counts, timing per stage, metrics) and ``config.yaml``.
+estimated) and the truth's in ``trajectory_gt_kitti.txt`` / ``trajectory_gt_tum.txt``,
+``summary.json`` (counts, timing per stage, metrics) and ``config.yaml``.
 """
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ from sibcl_fg.data.build import SampleConfig, build_sample
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError, XyzTileMap, _make_crop
+from sibcl_fg.eval.trajectory import write_kitti, write_tum
 from sibcl_fg.fusion.config import FusionConfig
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel, pixel_to_latlon
 from sibcl_fg.geometry.map_pose import MapPose, pose_errors
@@ -329,27 +331,6 @@ def _fmt(v: Any) -> str:
     if isinstance(v, (float, np.floating)):
         return "nan" if not math.isfinite(float(v)) else f"{float(v):.12g}"  # lat: 1e-5 m
     return str(v)
-
-
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method), w >= 0."""
-    m = R
-    tr = np.trace(m)
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-    else:
-        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    q = np.asarray(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
 
 
 # --------------------------------------------------------------------------- the run
@@ -794,18 +775,17 @@ def _write_outputs(
     atomic_write_text(out / "frames.csv", _csv_text(FRAMES_COLUMNS, frame_rows))
 
     # camera poses in the local frame (evo's KITTI and TUM formats)
-    kitti_lines, tum_lines = [], []
-    T_cam2imu = Pose.from_4x4(torch.from_numpy(calib.T_cam2imu))
-    for s in states:
-        T_imu = MapPose(torch.tensor(s.est)).to_se3(
-            float(s.roll_pitch[0]), float(s.roll_pitch[1]), s.height_m
-        )
+    # image_02 camera poses in the local frame (evo's KITTI and TUM formats), the estimate
+    # and the truth (OXTS) side by side: evo_ape kitti trajectory_gt_kitti.txt trajectory_kitti.txt
+    T_cam2imu = Pose.from_4x4(torch.from_numpy(calib.T_cam2imu).double())
+    rp = torch.tensor(np.stack([s.roll_pitch for s in states]), dtype=torch.float64)
+    height = torch.tensor([s.height_m for s in states], dtype=torch.float64)
+    stamps = np.array([s.timestamp for s in states])
+    for name, poses in (("trajectory", est), ("trajectory_gt", gt)):
+        T_imu = MapPose(torch.from_numpy(poses)).to_se3(rp[:, 0], rp[:, 1], height)
         T = (T_imu @ T_cam2imu).to_4x4().numpy()
-        kitti_lines.append(" ".join(f"{v:.9g}" for v in T[:3, :4].reshape(-1)))
-        q = _quat_xyzw(T[:3, :3])
-        tum_lines.append(f"{s.timestamp:.9f} " + " ".join(f"{v:.9g}" for v in (*T[:3, 3], *q)))
-    atomic_write_text(out / "trajectory_kitti.txt", "\n".join(kitti_lines) + "\n")
-    atomic_write_text(out / "trajectory_tum.txt", "\n".join(tum_lines) + "\n")
+        write_kitti(out / f"{name}_kitti.txt", T)
+        write_tum(out / f"{name}_tum.txt", stamps, T)
 
     statuses: dict[str, int] = {}
     for s in states:

@@ -179,3 +179,40 @@ def test_calibrate_fixes_recovers_a_known_scale(tmp_path: Path) -> None:
     assert 3.2 < res["cov_scale"] < 4.8
     assert res["n_fixes"] == n
     assert 1.9 < res["nees_median_scaled"] < 2.9
+
+
+def test_drift_reads_the_trajectories_smooth_writes(synth_root: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from sibcl_fg.cli import app
+
+    out = tmp_path / "odo"
+    summary = smooth(_cfg(synth_root, "odometry"), out)
+    res = CliRunner().invoke(app, ["drift", "--gt", str(out / "trajectory_gt_kitti.txt"),
+                                   "--est", str(out / "trajectory_kitti.txt"),
+                                   "--out", str(tmp_path / "d.json")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "d.json").read_text())
+    ate = rep["estimates"]["trajectory_kitti"]["ate"]["rmse_m"]
+    # the camera-pose ATE of the files is the IMU-pose ATE of the run (same planar offsets,
+    # rotated lever arm aside: within 0.5 m here)
+    assert abs(ate - summary["metrics"]["ate_rmse_m"]) < 0.5
+    res = CliRunner().invoke(app, ["drift", "--gt", str(out / "trajectory_gt_tum.txt"),
+                                   "--est", str(out / "trajectory_tum.txt")])  # fmt: skip
+    assert res.exit_code == 0 and "trajectory_tum" in res.output
+
+
+def test_fix_calibration_next_to_the_checkpoint(synth_root: Path, tmp_path: Path) -> None:
+    from sibcl_fg.pipeline import _apply_calibration, calibration_path
+
+    ckpt = tmp_path / "model.pt"
+    assert calibration_path(ckpt) == tmp_path / "model_calib.json"
+    cfg = _cfg(synth_root, "online", "fusion.fix.cov_scale=2")
+    assert _apply_calibration(cfg, ckpt) is None  # no file: the config's scale stays
+    assert cfg.fusion.fix.cov_scale == 2
+    (tmp_path / "model_calib.json").write_text(json.dumps({"cov_scale": 7.5}))
+    info = _apply_calibration(cfg, ckpt)
+    assert info["cov_scale"] == 7.5 and cfg.fusion.fix.cov_scale == 15.0
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ConfigError, match="bad.json"):
+        _apply_calibration(_cfg(synth_root, "online", f"calibration={tmp_path / 'bad.json'}"), None)
