@@ -51,6 +51,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work", default="outputs/bench_smooth")
     ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--label", default="", help="run folder suffix (scenarios: outliers, gap)")
     ap.add_argument("overrides", nargs="*", help="SmoothConfig key=value")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -65,7 +66,10 @@ def main() -> None:
                 model, path, _ = load_model(cfg)
             t0 = time.perf_counter()
             m = None if mode == "odometry" else model
-            s = smooth(cfg, Path(args.work) / root.name / mode, model=m, checkpoint_path=path)
+            run_dir = (
+                Path(args.work) / root.name / (mode + (f"_{args.label}" if args.label else ""))
+            )
+            s = smooth(cfg, run_dir, model=m, checkpoint_path=path)
             print(f"[bench_smooth] {root.name} {mode}: {time.perf_counter() - t0:.0f} s",
                   file=sys.stderr)  # fmt: skip
             results.append({
@@ -74,6 +78,8 @@ def main() -> None:
                 "fixes": s["fixes"], "estimate": brief(s["metrics"]),
                 "online": brief(s.get("metrics_online")), "prior": brief(s["metrics_prior"]),
                 "fixes_alone": brief(s["metrics_fixes"]), "calibration": s.get("calibration"),
+                "outages": s.get("outages"), "simulated_outliers": s.get("simulated_outliers"),
+                "label": args.label, "overrides": args.overrides, "run_dir": str(run_dir),
             })  # fmt: skip
     doc = {"benchmark": "sibcl-fg smooth end to end", "threads": args.threads,
            "goal_frames_per_s_offline": 2.0, "runs": results}  # fmt: skip

@@ -90,6 +90,7 @@ FRAMES_COLUMNS = (
     "fix_err_lateral_m", "fix_err_longitudinal_m", "fix_err_yaw_deg",
     "online_east_m", "online_north_m", "online_yaw_deg",
     "online_err_lateral_m", "online_err_longitudinal_m", "online_err_yaw_deg",
+    "fix_outlier",
 )  # fmt: skip
 """Columns of ``frames.csv`` (local metric frame of the drive; ``summary.json`` has its origin)."""
 
@@ -122,6 +123,10 @@ class SmoothConfig:
     step: int = 1  # frame step
     # s after frame 0, [[t0, t1], ...]: windows without any fix (a simulated outage)
     outages_s: list[list[float]] = field(default_factory=list)
+    # simulated gross outliers (robustness tests): this fraction of the fixes is moved by a
+    # random 5-30 m (fix_outlier_range_m) in a random direction, seeded per frame
+    fix_outlier_fraction: float = 0.0
+    fix_outlier_range_m: list[float] = field(default_factory=lambda: [5.0, 30.0])
     # JSON with the fitted "cov_scale" of the fixes (sibcl-fg calibrate); "auto": the
     # checkpoint's <name>_calib.json when it exists; "": none. Multiplies fusion.fix.cov_scale.
     calibration: str = "auto"
@@ -352,6 +357,21 @@ class _FrameState:
     mahalanobis2: float = float("nan")
     est: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     est_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    outlier: bool = False  # the fix was replaced by a simulated outlier
+
+
+def _inject_outlier(cfg: SmoothConfig, st: _FrameState, key: str) -> None:
+    """Replace the fix by a gross outlier with probability ``fix_outlier_fraction`` (the
+    covariance is kept: the fusion must notice by itself)."""
+    from sibcl_fg.data.sampling import frame_rng
+
+    rng = frame_rng(key, cfg.sample.init.seed, stream=7)
+    if rng.uniform() >= cfg.fix_outlier_fraction:
+        return
+    lo, hi = (float(v) for v in cfg.fix_outlier_range_m)
+    r, phi = rng.uniform(lo, hi), rng.uniform(0.0, 2.0 * math.pi)
+    st.fix = st.fix + np.array([r * math.cos(phi), r * math.sin(phi), 0.0])
+    st.outlier = True
 
 
 def _in_outage(t_rel_s: float, outages: list[list[float]]) -> bool:
@@ -474,6 +494,8 @@ def smooth(
         fix_allowed = uses_model and not _in_outage(fr.timestamp - t_first, cfg.outages_s)
         if fix_allowed:
             _refine(cfg, model, cache, calib, fr, frame, st, key, timing, device)
+            if cfg.fix_outlier_fraction > 0 and st.status == "fix":
+                _inject_outlier(cfg, st, key)
         elif uses_model:
             st.status = "outage"
 
@@ -706,6 +728,32 @@ def _refine(
     st.status = "fix"
 
 
+def _outage_report(
+    states: list[_FrameState], est: np.ndarray, gt: np.ndarray, outages: list[list[float]]
+) -> list[dict[str, Any]]:
+    """Per simulated outage: the largest position error inside it, the error when fixes
+    return, and the recovery time: seconds after the outage until the error is back within
+    max(1.5 x the median error before the outage, 0.5 m) (None if it never is)."""
+    t = np.array([s.timestamp for s in states]) - states[0].timestamp
+    pos = np.linalg.norm(est[:, :2] - gt[:, :2], axis=1)
+    out = []
+    for t0, t1 in outages:
+        inside = (t >= t0) & (t < t1)
+        before, after = t < t0, t >= t1
+        ref = max(1.5 * float(np.median(pos[before])) if before.any() else 0.0, 0.5)
+        rec = None
+        if after.any():
+            ok = np.flatnonzero(after & (pos <= ref))
+            rec = float(t[ok[0]] - t1) if ok.size else None
+        out.append({
+            "from_s": t0, "to_s": t1, "frames": int(inside.sum()),
+            "max_error_m": float(pos[inside].max()) if inside.any() else None,
+            "error_at_return_m": float(pos[after][0]) if after.any() else None,
+            "recovered_within_m": ref, "recovery_s": rec,
+        })  # fmt: skip
+    return out
+
+
 def _write_outputs(
     cfg: SmoothConfig,
     out: Path,
@@ -770,6 +818,7 @@ def _write_outputs(
             "online_err_lateral_m": err_online[k, 0],
             "online_err_longitudinal_m": err_online[k, 1],
             "online_err_yaw_deg": err_online[k, 2],
+            "fix_outlier": s.outlier,
         })  # fmt: skip
     atomic_write_text(out / "trajectory.csv", _csv_text(TRAJECTORY_COLUMNS, traj_rows))
     atomic_write_text(out / "frames.csv", _csv_text(FRAMES_COLUMNS, frame_rows))
@@ -823,6 +872,14 @@ def _write_outputs(
     }
     if cfg.mode == "offline":
         summary["metrics_online"] = trajectory_metrics(online_est, gt)
+    if cfg.outages_s:
+        summary["outages"] = _outage_report(states, est, gt, cfg.outages_s)
+    if cfg.fix_outlier_fraction > 0:
+        summary["simulated_outliers"] = {
+            "fraction": cfg.fix_outlier_fraction,
+            "n": sum(s.outlier for s in states),
+            "used": sum(s.outlier and s.status == "used" for s in states),
+        }
     if cache is not None:
         summary["sat_cache"] = {"windows_computed": cache.computed, "hits": cache.hits}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")

@@ -105,6 +105,7 @@ def test_model_modes_run_the_closed_loop(synth_root: Path, tmp_path: Path, mode:
         assert summary["timing_ms_per_frame"]["odometry_ms"] > 0
     if mode == "offline":
         assert "metrics_online" in summary
+        assert np.isfinite(cols["online_east_m"]).all()
     assert summary["timing_ms_per_frame"]["gafe_ms"] > 0
 
 
@@ -216,3 +217,35 @@ def test_fix_calibration_next_to_the_checkpoint(synth_root: Path, tmp_path: Path
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(ConfigError, match="bad.json"):
         _apply_calibration(_cfg(synth_root, "online", f"calibration={tmp_path / 'bad.json'}"), None)
+
+
+def test_simulated_outliers_move_the_fixes(synth_root: Path, tmp_path: Path) -> None:
+    model = _tiny_model()
+    base = read_frames_csv(_run(synth_root, tmp_path / "a", model) / "frames.csv")
+    out = _run(synth_root, tmp_path / "b", model, "fix_outlier_fraction=1.0")
+    moved = read_frames_csv(out / "frames.csv")
+    has_fix = np.isfinite(base["fix_east_m"])
+    assert has_fix.any() and (moved["fix_outlier"][has_fix] == 1).all()
+    d = np.hypot(
+        moved["fix_east_m"] - base["fix_east_m"], moved["fix_north_m"] - base["fix_north_m"]
+    )
+    assert ((d[has_fix] >= 5.0 - 1e-6) & (d[has_fix] <= 30.0 + 1e-6)).all()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["simulated_outliers"]["n"] == int(has_fix.sum())
+
+
+def test_simulated_outage_has_no_fixes_and_is_reported(synth_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "gap"
+    s = smooth(_cfg(synth_root, "online", "outages_s=[[0.15,0.35]]"), out, model=_tiny_model())
+    cols = read_frames_csv(out / "frames.csv")
+    t = cols["timestamp"] - cols["timestamp"][0]
+    gap = (t >= 0.15) & (t < 0.35)
+    assert gap.sum() == 2 and (cols["fix_status"][gap] == "outage").all()
+    assert np.isnan(cols["fix_east_m"][gap]).all()
+    (rep,) = s["outages"]
+    assert rep["frames"] == 2 and rep["max_error_m"] is not None
+
+
+def _run(root: Path, out: Path, model: SIBCLModel, *extra: str) -> Path:
+    smooth(_cfg(root, "single", *extra), out, model=model)
+    return out
