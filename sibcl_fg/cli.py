@@ -33,6 +33,23 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+def _out_dir(out: Path | None, command: str) -> tuple[Path, Path | None]:
+    """``out``, or a new ``outputs/<command>/<timestamp>/`` (and its base for ``latest``)."""
+    if out is not None:
+        return out, None
+    from sibcl_fg.outputs import timestamped_dir
+
+    base = Path("outputs") / command
+    return timestamped_dir(base), base
+
+
+def _update_latest(base: Path | None, out: Path) -> None:
+    if base is not None:
+        from sibcl_fg.outputs import update_latest
+
+        update_latest(base, out)
+
+
 def _version_callback(value: bool) -> None:
     if value:
         typer.echo(f"sibcl-fg {__version__}")
@@ -234,7 +251,9 @@ def evaluate(
     init_yaw: float = typer.Option(
         None, "--init-yaw", help="Half-width of the sampled yaw offset (deg; 30)."
     ),
-    out: Path = typer.Option(..., "--out", help="Output folder (metrics.json, per_frame.csv)."),
+    out: Path = typer.Option(
+        None, "--out", help="Output folder (default: outputs/evaluate/<timestamp>, + latest)."
+    ),
 ) -> None:
     """Evaluate a model on a split: DIR/metrics.json, DIR/per_frame.csv, the Table I row.
 
@@ -243,6 +262,7 @@ def evaluate(
     """
     from sibcl_fg.evaluate import evaluate as run_evaluate
 
+    out, base = _out_dir(out, "evaluate")
     run_evaluate(
         data,
         split,
@@ -254,6 +274,7 @@ def evaluate(
         init_longitudinal_m=init_longitudinal,
         init_yaw_deg=init_yaw,
     )
+    _update_latest(base, out)
 
 
 @app.command()
@@ -268,7 +289,9 @@ def smooth(
     ),
     mode: str = typer.Option("offline", "--mode", help="odometry | single | online | offline."),
     config: Path = typer.Option(None, "--config", "-c", help="Smooth config YAML."),
-    out: Path = typer.Option(..., "--out", help="Output folder."),
+    out: Path = typer.Option(
+        None, "--out", help="Output folder (default: outputs/smooth/<timestamp>, + latest)."
+    ),
 ) -> None:
     """Sequential localization of one drive: KISS-ICP odometry + SIBCL fixes fused in GTSAM.
 
@@ -288,7 +311,9 @@ def smooth(
         mode=mode,
         checkpoint=str(checkpoint) if checkpoint else None,
     )
+    out, base = _out_dir(out, "smooth")
     summary = run_smooth(cfg, out)
+    _update_latest(base, out)
     m = summary["metrics"]
     typer.echo(
         json.dumps(

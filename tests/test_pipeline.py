@@ -122,6 +122,13 @@ def test_corrupt_scan_is_skipped_and_bridged(synth_root: Path, tmp_path: Path) -
     assert [f["index"] for f in summary["frames_skipped"]] == [2]
     assert "0000000002.bin" in summary["frames_skipped"][0]["reason"]
     assert summary["n_bridged"] == 1
+    # a missing scan right after: one gap of two frames, one bridge
+    scan.with_name("0000000003.bin").unlink()
+    summary = smooth(_cfg(root, "odometry"), tmp_path / "out2")
+    assert summary["n_frames"] == 3 and summary["n_bridged"] == 1
+    assert [f["index"] for f in summary["frames_skipped"]] == [2, 3]
+    cols = read_frames_csv(tmp_path / "out2" / "frames.csv")
+    assert list(cols["index"]) == [0, 1, 4] and np.isfinite(cols["est_east_m"]).all()
 
 
 def test_too_short_drive_and_bad_config(synth_root: Path, tmp_path: Path) -> None:
