@@ -60,11 +60,11 @@ optim:
 batch_size: 3
 epochs: 50
 max_steps: null
-max_time_s: 2100.0
+max_time_s: 5700.0
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 150
+val_every: 300
 val_max_frames: 30
 val_batch_size: 1
 best_metric: position_median_m
