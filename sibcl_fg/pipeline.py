@@ -59,7 +59,7 @@ from sibcl_fg.data.build import SampleConfig, build_sample
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError, XyzTileMap, _make_crop
-from sibcl_fg.eval.trajectory import write_kitti, write_tum
+from sibcl_fg.eval.trajectory import distance_travelled, write_kitti, write_tum
 from sibcl_fg.fusion.config import FusionConfig
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel, pixel_to_latlon
 from sibcl_fg.geometry.map_pose import MapPose, pose_errors
@@ -301,8 +301,7 @@ def trajectory_metrics(est: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
     against the distance travelled, m per 100 m) of IMU poses (N, 3) against the truth."""
     err = _errors(est, gt)
     pos = np.linalg.norm(np.asarray(est)[:, :2] - np.asarray(gt)[:, :2], axis=1)
-    steps = np.linalg.norm(np.diff(np.asarray(gt)[:, :2], axis=0), axis=1)
-    dist = np.concatenate([[0.0], np.cumsum(steps)])
+    dist = distance_travelled(np.asarray(gt)[:, :2])
     ok = np.isfinite(pos)
     slope = None
     if ok.sum() >= 2 and np.ptp(dist[ok]) > 0:
@@ -779,8 +778,7 @@ def _write_outputs(
     err_fix = _errors(fix, gt)
     online = online_est if cfg.mode == "offline" else np.full_like(est, np.nan)
     err_online = _errors(online, gt)
-    steps = np.linalg.norm(np.diff(gt[:, :2], axis=0), axis=1)
-    dist = np.concatenate([[0.0], np.cumsum(steps)])
+    dist = distance_travelled(gt[:, :2])
     lat, lon, _ = frame.to_latlon(np.concatenate([est[:, :2], np.zeros((len(est), 1))], 1))
     sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
 
