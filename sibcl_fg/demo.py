@@ -7,7 +7,9 @@ Steps (:func:`run_demo`):
    suburb, seed 301, one drive, 400 m; the bundled model was trained on seeds 101-106 and
    evaluated on 201-203). A world whose ``world.json`` matches the config (and has enough
    frames) is reused, anything else is generated (into a temporary folder, then renamed into
-   place). With :attr:`DemoConfig.drive` set, ``data`` is used as it is, never generated.
+   place); a folder is only replaced when it is empty or the demo created it (it holds
+   :data:`DEMO_MARKER`), any other one is refused saying what differs. With
+   :attr:`DemoConfig.drive` set, ``data`` is used as it is, never generated.
 2. the model: built once (the bundled checkpoint or ``checkpoint``) and passed to every run;
 3. ``smooth`` in the modes ``odometry`` (KISS-ICP only), ``single`` (SIBCL on every frame from
    the paper's sampled +-10 m / +-30 deg priors: the single-frame evaluation on the drive) and
@@ -53,6 +55,9 @@ DEMO_DATA_DIR = Path("data/demo")
 """Where demo worlds are generated: ``data/demo/<style>_<seed>`` (``data/`` is not tracked)."""
 DEFAULT_DATA = DEMO_DATA_DIR / "suburb_301"
 """The default demo drive's dataset root."""
+DEMO_MARKER = ".sibcl-fg-demo-world"
+"""File that :func:`generate_world` puts into each world it creates: only such a folder (or
+an empty one) is ever replaced by the demo."""
 
 
 @dataclass
@@ -112,30 +117,54 @@ def _read_world(root: Path) -> dict[str, Any] | None:
     return doc if isinstance(doc, dict) else None
 
 
-def world_matches(root: str | Path, cfg: DemoConfig) -> bool:
-    """True when ``root/world.json`` is a world of this generator made with the config's
-    style, seed, one drive and size, with at least ``start + frames`` frames."""
+def world_differences(root: str | Path, cfg: DemoConfig) -> list[str]:
+    """How ``root/world.json`` differs from the world the config asks for (this generator's
+    version, style, seed, one drive, size, no test town or margin, at least ``start + frames``
+    frames), one ``"<what> <found> (wanted <wanted>)"`` item each; empty when it matches."""
     from sibcl_fg.data.synthetic.export import EXPORT_VERSION
     from sibcl_fg.data.synthetic.world import GENERATOR_VERSION
 
     doc = _read_world(Path(root))
     if doc is None:
-        return False
-    try:
-        cmd = doc["config"]["command"]
-        return (
-            doc.get("generator_version") == GENERATOR_VERSION
-            and doc.get("export_version") == EXPORT_VERSION
-            and cmd.get("style") == cfg.style
-            and int(cmd.get("seed")) == int(cfg.seed)
-            and int(cmd.get("drives")) == 1
-            and float(cmd.get("size_m")) == float(cfg.size_m)
-            and cmd.get("test_style") is None
-            and cmd.get("margin_m") is None
-            and int(cmd.get("frames")) >= cfg.start + cfg.frames
-        )
-    except (KeyError, TypeError, ValueError):
-        return False
+        return ["no readable world.json"]
+    cmd = (doc.get("config") or {}).get("command")
+    if not isinstance(cmd, dict):
+        return ["world.json has no config.command"]
+
+    def num(value: Any, kind: type) -> Any:
+        try:
+            return kind(value)
+        except (TypeError, ValueError):
+            return value
+
+    need = cfg.start + cfg.frames
+    found_frames = num(cmd.get("frames"), int)
+    checks = [
+        ("generator_version", doc.get("generator_version"), GENERATOR_VERSION, None),
+        ("export_version", doc.get("export_version"), EXPORT_VERSION, None),
+        ("style", cmd.get("style"), cfg.style, None),
+        ("seed", num(cmd.get("seed"), int), int(cfg.seed), None),
+        ("drives", num(cmd.get("drives"), int), 1, None),
+        ("size_m", num(cmd.get("size_m"), float), float(cfg.size_m), None),
+        ("test_style", cmd.get("test_style"), None, None),
+        ("margin_m", cmd.get("margin_m"), None, None),
+        ("frames", found_frames, need,
+         isinstance(found_frames, int) and found_frames >= need),
+    ]  # fmt: skip
+    out = []
+    for what, found, wanted, ok in checks:
+        if ok is None:
+            ok = found == wanted
+        if not ok:
+            want = f">= {wanted}" if what == "frames" else repr(wanted)
+            out.append(f"{what} {found!r} (wanted {want})")
+    return out
+
+
+def world_matches(root: str | Path, cfg: DemoConfig) -> bool:
+    """True when ``root/world.json`` is a world of this generator made with the config's
+    style, seed, one drive and size, with at least ``start + frames`` frames."""
+    return not world_differences(root, cfg)
 
 
 def _world_drive(doc: dict[str, Any]) -> str:
@@ -149,16 +178,47 @@ def _drive_dir(root: Path, drive: str) -> Path:
     return raw / date / drive
 
 
+def _made_by_demo(folder: Path) -> bool:
+    """True when ``folder`` was created by :func:`generate_world` (it holds the marker)."""
+    return (folder / DEMO_MARKER).is_file()
+
+
+def _check_replaceable(folder: Path) -> None:
+    """Raise ``DataError`` unless ``folder`` is missing, empty or created by the demo."""
+    from sibcl_fg.data.oxts import DataError
+
+    if not folder.exists() and not folder.is_symlink():
+        return
+    if folder.is_dir() and not folder.is_symlink():
+        if _made_by_demo(folder) or not any(folder.iterdir()):
+            return
+    raise DataError(
+        f"{folder}: exists and was not created by the demo (no {DEMO_MARKER} in it); "
+        "it is left as it is: remove it yourself or choose another --data"
+    )
+
+
+def _remove_demo_folder(folder: Path) -> None:
+    """Remove ``folder`` when it is empty or was created by the demo; refuse anything else."""
+    _check_replaceable(folder)
+    if folder.is_dir():
+        shutil.rmtree(folder)
+
+
 def generate_world(cfg: DemoConfig, root: Path) -> dict[str, Any]:
-    """Generate the demo world into ``<root>.tmp`` and rename it to ``root`` (replacing an
-    old synthetic world there); returns its ``world.json``."""
+    """Generate the demo world into ``.<root>.tmp`` and rename it to ``root``; returns its
+    ``world.json``. Only an empty ``root`` or one this function created (it holds
+    :data:`DEMO_MARKER`) is replaced; anything else raises ``DataError`` before any work."""
     from tqdm import tqdm
 
     from sibcl_fg.data.synthetic.export import synthesize
 
+    root = Path(root)
     tmp = root.with_name(f".{root.name}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    _check_replaceable(root)  # before any work
+    _remove_demo_folder(tmp)  # a stale one of a killed generation
+    tmp.mkdir(parents=True)
+    (tmp / DEMO_MARKER).write_text("created by sibcl-fg demo; it may replace this folder\n")
     n = cfg.start + cfg.frames
     log.info("generating the demo world (%s, seed %d, %d frames, %.0f m) in %s",
              cfg.style, cfg.seed, n, cfg.size_m, root)  # fmt: skip
@@ -173,8 +233,7 @@ def generate_world(cfg: DemoConfig, root: Path) -> dict[str, Any]:
                          size_m=cfg.size_m, progress=bar.update, on_total=on_total)  # fmt: skip
     finally:
         bar.close()
-    if root.exists():
-        shutil.rmtree(root)
+    _remove_demo_folder(root)
     root.parent.mkdir(parents=True, exist_ok=True)
     os.replace(tmp, root)
     return doc
@@ -182,24 +241,41 @@ def generate_world(cfg: DemoConfig, root: Path) -> dict[str, Any]:
 
 def prepare_data(cfg: DemoConfig) -> tuple[Path, str, dict[str, Any]]:
     """``(root, drive, info)`` of the demo drive, generated when needed (module docstring).
-    ``info``: ``{"generated": bool, "generate_s": s, "world": "..."}``."""
+    ``info``: ``{"generated": bool, "generate_s": s, "world": "..."}``.
+
+    A folder is replaced only when the demo created it; any other non-empty folder whose
+    ``world.json`` does not match raises ``DataError`` saying what differs."""
     from sibcl_fg.data.oxts import DataError
+    from sibcl_fg.outputs import refuse_incomplete
 
     root = Path(str(cfg.data))
+    if root.is_dir():
+        refuse_incomplete(root)
     if cfg.drive:
         if not _drive_dir(root, cfg.drive).is_dir():
             raise DataError(f"{root}: drive {cfg.drive} not found ({_drive_dir(root, cfg.drive)})")
         return root, cfg.drive, {"generated": False, "generate_s": 0.0, "world": "given"}
-    if world_matches(root, cfg):
+    diffs = world_differences(root, cfg)
+    if not diffs:
         doc = _read_world(root)
         assert doc is not None
         log.info("reusing the demo world %s", root)
         return root, _world_drive(doc), {"generated": False, "generate_s": 0.0, "world": "reused"}
-    if root.exists() and any(root.iterdir()) and _read_world(root) is None:
+    if root.exists() and not root.is_dir():
+        raise DataError(f"{root}: exists and is not a folder; choose another --data")
+    if root.is_dir() and any(root.iterdir()) and not _made_by_demo(root):
+        if _read_world(root) is None:
+            raise DataError(
+                f"{root}: exists and is not a synthetic world (no world.json); pass --drive to "
+                "run one of its drives as it is, or choose another --data"
+            )
         raise DataError(
-            f"{root}: exists and is not a synthetic world (no world.json); pass --drive to run "
-            "one of its drives as it is, or choose another --data"
+            f"{root}: holds a synthetic world made with other settings ({'; '.join(diffs)}) "
+            "that the demo did not create, so it is not replaced: pass matching settings, "
+            "--drive to run one of its drives as it is, or another --data"
         )
+    if root.is_dir() and any(root.iterdir()):
+        log.info("replacing the demo world %s (%s)", root, "; ".join(diffs))
     t0 = time.perf_counter()
     doc = generate_world(cfg, root)
     info = {"generated": True, "generate_s": time.perf_counter() - t0, "world": "generated"}
@@ -369,6 +445,7 @@ def run_demo(
 __all__ = [
     "DEFAULT_DATA",
     "DEMO_DATA_DIR",
+    "DEMO_MARKER",
     "DemoConfig",
     "generate_world",
     "load_demo_config",
@@ -377,6 +454,7 @@ __all__ = [
     "prepare_data",
     "run_demo",
     "smooth_config",
+    "world_differences",
     "world_matches",
     "write_frame_data",
 ]

@@ -17,6 +17,8 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 LATEST = "latest"
+INCOMPLETE = "INCOMPLETE"
+"""Marker file of a folder still being written (``synth``): written first, removed last."""
 
 
 def timestamped_dir(base: str | Path, stamp: str | None = None) -> Path:
@@ -53,4 +55,38 @@ def update_latest(base: str | Path, target: str | Path) -> Path | None:
     return link
 
 
-__all__ = ["LATEST", "timestamped_dir", "update_latest"]
+def mark_incomplete(folder: str | Path, what: str) -> Path:
+    """Create ``folder`` if needed and put the :data:`INCOMPLETE` marker into it."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    marker = folder / INCOMPLETE
+    marker.write_text(f"{what} did not finish writing this folder; do not use it\n")
+    return marker
+
+
+def mark_complete(folder: str | Path) -> None:
+    """Remove the :data:`INCOMPLETE` marker of ``folder`` (the last step of a writer)."""
+    (Path(folder) / INCOMPLETE).unlink(missing_ok=True)
+
+
+def refuse_incomplete(folder: str | Path) -> None:
+    """Raise ``DataError`` naming the marker when ``folder`` holds :data:`INCOMPLETE`."""
+    marker = Path(folder) / INCOMPLETE
+    if marker.exists():
+        from sibcl_fg.data.oxts import DataError
+
+        raise DataError(
+            f"{marker}: the folder was not completely written (a killed or failed run); "
+            "generate it again"
+        )
+
+
+__all__ = [
+    "INCOMPLETE",
+    "LATEST",
+    "mark_complete",
+    "mark_incomplete",
+    "refuse_incomplete",
+    "timestamped_dir",
+    "update_latest",
+]
