@@ -203,6 +203,9 @@ def train(
     ),
     out: Path = typer.Option(..., "--out", help="Output folder (log, checkpoints, config)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/last.pt."),
+    force: bool = typer.Option(
+        False, "--force", help="Replace a run already in OUT (without --resume: refused)."
+    ),
 ) -> None:
     """Train SIBCL (Adam, checkpoints, best model on the validation split); runs under torchrun.
 
@@ -221,7 +224,7 @@ def train(
         else:
             raise typer.BadParameter("--config is required (except with --resume of a run)")
     cfg = load_train_config(config, list(overrides or []))
-    summary = run_train(cfg, out, resume=resume)
+    summary = run_train(cfg, out, resume=resume, force=force)
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(
             f"stopped ({summary['stopped']}) at step {summary['step']}; "

@@ -16,6 +16,11 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+
+class OutputError(ValueError):
+    """An output folder that cannot be written as asked (it holds another run, ...)."""
+
+
 LATEST = "latest"
 INCOMPLETE = "INCOMPLETE"
 """Marker file of a folder still being written (``synth``): written first, removed last."""
@@ -84,6 +89,7 @@ def refuse_incomplete(folder: str | Path) -> None:
 __all__ = [
     "INCOMPLETE",
     "LATEST",
+    "OutputError",
     "mark_complete",
     "mark_incomplete",
     "refuse_incomplete",

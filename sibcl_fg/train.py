@@ -94,6 +94,13 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     find_unused_parameters: bool = True  # DDP: tolerate parameters without gradient
 
+    def __post_init__(self) -> None:
+        # a run that cannot take a single step would write an untrained last.pt
+        if self.epochs < 1:
+            raise ConfigError(f"epochs: must be >= 1, got {self.epochs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"max_steps: must be >= 1 (or null: no limit), got {self.max_steps}")
+
 
 # --------------------------------------------------------------------------- helpers
 def seed_everything(seed: int) -> None:
@@ -136,6 +143,24 @@ def _float(x: Any) -> float | None:
     return float(x)
 
 
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl")
+"""The files of a training run in its output folder."""
+
+
+def _guard_out_dir(out: Path, resume: bool, force: bool) -> list[Path]:
+    """The run files already in ``out``; raises ``OutputError`` when there are some and the
+    run neither resumes nor is forced (a new run would overwrite or mix with them)."""
+    from sibcl_fg.outputs import OutputError
+
+    found = [out / name for name in RUN_FILES if (out / name).exists()]
+    if found and not resume and not force:
+        raise OutputError(
+            f"{out}: holds a training run ({', '.join(p.name for p in found)}); "
+            "use --resume to continue it, --force to replace it, or another --out"
+        )
+    return found
+
+
 def _truncate_log(path: Path, step: int) -> None:
     """Drop the lines of ``log.jsonl`` after ``step`` (written after the last checkpoint)."""
     if not path.is_file():
@@ -164,9 +189,14 @@ def train(
     resume: bool = False,
     model_factory: Callable[[Any], torch.nn.Module] | None = None,
     progress: bool = True,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Train (or resume) into ``out_dir`` (see the module docstring); returns a summary dict
     ``{"step", "epoch", "best_val", "stopped", "last", "best", "out_dir"}``.
+
+    Without ``resume``, an ``out_dir`` that already holds a run (``last.pt``, ``best.pt`` or
+    ``log.jsonl``) raises ``OutputError`` before anything is read or written; ``force``
+    removes those files instead (when the new run starts writing).
 
     ``model_factory`` builds the model from ``cfg.model`` (default ``SIBCLModel``); the model
     must provide ``forward(batch) -> dict`` with ``"pose"`` and ``loss(batch, pred) -> dict``
@@ -176,7 +206,7 @@ def train(
 
     ctx = setup_distributed(cfg.device)
     try:
-        return _train(cfg, Path(out_dir), resume, model_factory, progress, ctx)
+        return _train(cfg, Path(out_dir), resume, model_factory, progress, ctx, force)
     finally:
         ctx.close()
 
@@ -188,6 +218,7 @@ def _train(
     model_factory: Callable[[Any], torch.nn.Module] | None,
     progress: bool,
     ctx: Any,
+    force: bool = False,
 ) -> dict[str, Any]:
     import torch.distributed as dist
     from torch.nn.parallel import DistributedDataParallel
@@ -207,6 +238,7 @@ def _train(
     t_start = time.perf_counter()
     if cfg.batch_size < 1:
         raise ConfigError(f"batch_size must be >= 1, got {cfg.batch_size}")
+    old_run = _guard_out_dir(out, resume, force)  # before any work
     if model_factory is None:
         from sibcl_fg.models import SIBCLModel
 
@@ -261,6 +293,11 @@ def _train(
         out.mkdir(parents=True, exist_ok=True)
         if resume:
             _truncate_log(log_path, step)
+        elif old_run:  # --force: the new run replaces the old one, never mixes with it
+            log.warning("--force: removing the earlier run's %s in %s",
+                        ", ".join(p.name for p in old_run), out)  # fmt: skip
+            for path in old_run:
+                path.unlink(missing_ok=True)
         save_config(cfg, out)
     ctx.barrier()
 
