@@ -50,6 +50,16 @@ def _update_latest(base: Path | None, out: Path) -> None:
         update_latest(base, out)
 
 
+def _check_model(model: object, path: Path | None) -> None:
+    """Range checks of the model settings a command takes (``model.solver.iterations``)."""
+    from sibcl_fg.config import ConfigError, check_nested_range
+
+    try:
+        check_nested_range(model, "solver.iterations", "model", ge=1)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}" if path is not None else str(err)) from err
+
+
 def _version_callback(value: bool) -> None:
     if value:
         typer.echo(f"sibcl-fg {__version__}")
@@ -167,6 +177,14 @@ def synth(
     for style in (town, test_town):
         if style is not None and style not in TOWN_STYLES:
             raise typer.BadParameter(f"unknown town style {style!r}; use one of {TOWN_STYLES}")
+    for hint, value, ok, want in (
+        ("--drives", drives, drives >= 1, ">= 1"),
+        ("--frames", frames, frames >= 1, ">= 1"),
+        ("--size", size, size > 0 and size != float("inf"), "> 0 m"),
+        ("--margin", margin, margin is None or 0 <= margin < float("inf"), ">= 0 m"),
+    ):
+        if not ok:
+            raise typer.BadParameter(f"must be {want}, got {value}", param_hint=hint)
     bar = tqdm(total=0, unit="frame", desc="synth", disable=None)
 
     def on_total(n: int) -> None:
@@ -224,6 +242,7 @@ def train(
         else:
             raise typer.BadParameter("--config is required (except with --resume of a run)")
     cfg = load_train_config(config, list(overrides or []))
+    _check_model(cfg.model, config)
     summary = run_train(cfg, out, resume=resume, force=force)
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(
@@ -263,8 +282,12 @@ def evaluate(
     Split lines with three offsets use them; lines without get initial poses drawn with
     --init-seed. Under torchrun the frames are sharded across the processes.
     """
+    from sibcl_fg.config import check_nested_range, parse_overrides
     from sibcl_fg.evaluate import evaluate as run_evaluate
 
+    given = parse_overrides(list(overrides or []))
+    check_nested_range(given, "max_frames", ge=1, none_ok=True)
+    _check_model(given.get("model") or {}, None)
     out, base = _out_dir(out, "evaluate")
     run_evaluate(
         data,

@@ -117,7 +117,65 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, prefix: str = "") -> T:
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else name
         kwargs[name] = _convert(value, hints[name], key)
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ConfigError as err:
+        if not prefix:
+            raise
+        raise ConfigError(_prefixed(prefix, str(err))) from err
+
+
+def _prefixed(prefix: str, msg: str) -> str:
+    """``msg`` of a nested config's own check (``"field: ..."`` or ``"<section>.field: ..."``)
+    with the full dotted key ``prefix.field``."""
+    last = prefix.rsplit(".", 1)[-1]
+    if msg.startswith(f"{prefix}."):
+        return msg
+    if msg.startswith(f"{last}."):
+        return f"{prefix}{msg[len(last) :]}"
+    return f"{prefix}.{msg}"
+
+
+def check_range(
+    key: str,
+    value: float | None,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    none_ok: bool = False,
+) -> None:
+    """Raise ``ConfigError("<key>: must be ..., got <value>")`` unless ``value`` is finite and
+    within the bounds (``None`` passes when ``none_ok``)."""
+    if value is None and none_ok:
+        return
+    bounds = [f"{op} {b:g}" for op, b in ((">=", ge), (">", gt), ("<=", le)) if b is not None]
+    want = " and ".join(bounds) + (" (or null)" if none_ok else "")
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected a number {want}, got {value!r}") from None
+    ok = v == v and abs(v) != float("inf")
+    ok = ok and (ge is None or v >= ge) and (gt is None or v > gt) and (le is None or v <= le)
+    if not ok:
+        raise ConfigError(f"{key}: must be {want}, got {value!r}")
+
+
+def check_nested_range(cfg: Any, key: str, prefix: str = "", **bounds: Any) -> None:
+    """:func:`check_range` of the value at dotted ``key`` inside ``cfg`` (mappings or
+    dataclasses, mixed) when it is set there; ``prefix`` starts the key in the message
+    (``check_nested_range(cfg.model, "solver.iterations", "model", ge=1)``)."""
+    node = cfg
+    for part in key.split("."):
+        if isinstance(node, dict):
+            if part not in node:
+                return
+            node = node[part]
+        elif hasattr(node, part):
+            node = getattr(node, part)
+        else:
+            return
+    check_range(f"{prefix}.{key}" if prefix else key, node, **bounds)
 
 
 def to_dict(cfg: Any) -> Any:

@@ -90,6 +90,9 @@ class DemoConfig:
         for key in ("mode", "root", "drive"):
             if key in self.smooth:
                 raise ConfigError(f"smooth.{key}: set by the demo (use data / drive instead)")
+        from sibcl_fg.pipeline import SmoothConfig
+
+        from_dict(SmoothConfig, self.smooth, prefix="smooth")  # its range checks, before any work
 
 
 def load_demo_config(

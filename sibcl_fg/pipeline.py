@@ -134,8 +134,17 @@ class SmoothConfig:
     progress: bool = True  # tqdm bar
 
     def __post_init__(self) -> None:
+        from sibcl_fg.config import check_nested_range, check_range
+
         if self.mode not in MODES:
             raise ConfigError(f"mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        check_range("start", self.start, ge=0)
+        check_range("stop", self.stop, ge=0, none_ok=True)
+        if self.stop is not None and self.stop <= self.start:
+            raise ConfigError(f"stop: must be > start ({self.start}), got {self.stop}")
+        check_range("step", self.step, ge=1)
+        check_range("fix_outlier_fraction", self.fix_outlier_fraction, ge=0, le=1)
+        check_nested_range(self.model, "solver.iterations", "model", ge=1)
         if self.sat_window_px < self.sample.sat_size_px + self.sat_window_step_px - 1:
             raise ConfigError(
                 f"sat_window_px={self.sat_window_px}: must be >= sample.sat_size_px + "

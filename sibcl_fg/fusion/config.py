@@ -39,6 +39,15 @@ class FixConfig:
     # again (a re-localization; 0 = never)
     gate_reset_after: int = 30
 
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        check_range("cov_scale", self.cov_scale, gt=0)
+        check_range("min_sigma_m", self.min_sigma_m, gt=0)
+        check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)
+        check_range("max_sigma_m", self.max_sigma_m, gt=0)
+        check_range("gate_reset_after", self.gate_reset_after, ge=0)
+
 
 @dataclass
 class FusionConfig:

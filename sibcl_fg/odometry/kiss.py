@@ -30,6 +30,20 @@ class KissConfig:
     max_points_per_voxel: int = 20
     max_threads: int = 0  # 0 = all cores
 
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import ConfigError, check_range
+
+        check_range("max_range_m", self.max_range_m, gt=0)
+        check_range("min_range_m", self.min_range_m, ge=0)
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(
+                f"min_range_m: must be < max_range_m ({self.max_range_m:g}), "
+                f"got {self.min_range_m!r}"
+            )
+        check_range("voxel_size_m", self.voxel_size_m, gt=0, none_ok=True)
+        check_range("max_points_per_voxel", self.max_points_per_voxel, ge=1)
+        check_range("max_threads", self.max_threads, ge=0)
+
 
 def _R_level(roll_pitch: np.ndarray) -> np.ndarray:
     """(N, 3, 3) Ry(pitch) Rx(roll) of (N, 2) (roll, pitch) in rad."""
