@@ -27,9 +27,7 @@ keys (with shapes) and the model config keys that differ from the checkpoint's.
 
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -37,7 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sibcl_fg.config import to_dict
+from sibcl_fg.config import atomic_write_file, to_dict
 
 FORMAT = "sibcl_fg.checkpoint/1"
 """The ``format`` tag of a checkpoint dict."""
@@ -113,7 +111,8 @@ def save_checkpoint(
     batch_size: int | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write a checkpoint dict (see the module docstring) atomically: temp file + rename."""
+    """Write a checkpoint dict (see the module docstring) atomically: temp file + rename, with
+    the umask's file mode; temporary files of killed saves of ``path`` are removed first."""
     from sibcl_fg import __version__
 
     path = Path(path)
@@ -137,16 +136,7 @@ def save_checkpoint(
         "batch_size": None if batch_size is None else int(batch_size),
         "extra": {"package_version": __version__, **dict(extra or {})},
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(ckpt, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_file(path, lambda tmp: torch.save(ckpt, tmp), clean_stale=True)
 
 
 def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
