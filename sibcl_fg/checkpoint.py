@@ -28,6 +28,7 @@ keys (with shapes) and the model config keys that differ from the checkpoint's.
 from __future__ import annotations
 
 import random
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -139,6 +140,24 @@ def save_checkpoint(
     return atomic_write_file(path, lambda tmp: torch.save(ckpt, tmp), clean_stale=True)
 
 
+def _load_failure(path: Path, err: Exception) -> str:
+    """Why ``torch.load`` could not read ``path``, in one line and without torch's advice on
+    loading it some unsafe way."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()
+    if "Weights only load failed" in text:
+        found = re.search(r"WeightsUnpickler error:\s*(.+?)(?:\.\s+Please use|\n|$)", text)
+        what = found.group(1).strip() if found else "objects other than tensors and plain data"
+        return f"it holds objects that loading would have to run code for: {what[:200]}"
+    try:
+        if path.stat().st_size == 0:
+            return "the file is empty"
+    except OSError:
+        pass
+    first = text.splitlines()[0].split(". ")[0] if text else ""
+    detail = f"{type(err).__name__}: {first[:200]}" if first else type(err).__name__
+    return f"not a readable torch file: {detail}"
+
+
 def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
     """Read a checkpoint with ``torch.load(..., weights_only=True)`` (never runs code).
 
@@ -153,10 +172,8 @@ def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, An
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # every failure means "not a checkpoint"
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
-            f"{path}: not a sibcl_fg checkpoint (torch.load with weights_only=True failed: "
-            f"{type(err).__name__}: {first[:300]})"
+            f"{path}: not a sibcl_fg checkpoint ({_load_failure(path, err)})"
         ) from err
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__

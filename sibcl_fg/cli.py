@@ -7,6 +7,7 @@ so `sibcl-fg --help` stays fast.
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 
 import typer
@@ -23,6 +24,29 @@ app = typer.Typer(
 )
 
 log = logging.getLogger("sibcl_fg")
+
+EXIT_ERROR = 2
+"""Exit status of an expected error (bad input: a config, data, checkpoint or output folder)."""
+_EXPECTED_ERRORS = (
+    ("sibcl_fg.config", "ConfigError"),
+    ("sibcl_fg.data.oxts", "DataError"),
+    ("sibcl_fg.checkpoint", "CheckpointError"),
+    ("sibcl_fg.outputs", "OutputError"),
+    ("sibcl_fg.models.vgg", "VGGWeightsError"),
+)
+_state = {"verbose": False}
+
+
+def _is_expected(err: BaseException) -> bool:
+    """True for the errors of bad input, which name the file or key (no traceback needed);
+    their modules are looked up only when loaded, so nothing heavy is imported here."""
+    if isinstance(err, OSError) and err.filename is not None:
+        return True  # a file that cannot be read or written (named)
+    for module, name in _EXPECTED_ERRORS:
+        cls = getattr(sys.modules.get(module), name, None)
+        if cls is not None and isinstance(err, cls):
+            return True
+    return False
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -71,9 +95,12 @@ def _main(
     version: bool = typer.Option(
         False, "--version", callback=_version_callback, is_eager=True, help="Print the version."
     ),
-    verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging."),
+    verbose: bool = typer.Option(
+        False, "--verbose", "-v", help="Debug logging, and the traceback of an error."
+    ),
 ) -> None:
     """Satellite-image based cross-view localization."""
+    _state["verbose"] = verbose
     _setup_logging(verbose)
 
 
@@ -373,6 +400,10 @@ def drift(
     from sibcl_fg.eval.report import table_markdown
     from sibcl_fg.eval.trajectory import DRIFT_COLUMNS, drift_report
 
+    if fmt.lower() not in ("auto", "kitti", "tum"):
+        raise typer.BadParameter(f"expected auto, kitti or tum, got {fmt!r}", param_hint="--format")
+    if out is not None and out.is_dir():
+        raise typer.BadParameter(f"{out} is a folder, not a JSON file", param_hint="--out")
     report, rows = drift_report(gt, list(est), align=align, fmt=fmt)
     typer.echo(table_markdown(DRIFT_COLUMNS, rows))
     if out is not None:
@@ -396,9 +427,26 @@ def calibrate(
     typer.echo(json.dumps(result, indent=2))
 
 
-def main() -> None:
-    """Console-script entry point."""
-    app()
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point: an expected error (bad input) prints one line
+    ``sibcl-fg: error: <message>`` and exits with :data:`EXIT_ERROR` (2), its traceback only
+    with ``--verbose``; bad options exit 2 with typer's usage message; anything else is a bug
+    and shows its traceback."""
+    import traceback
+
+    _state["verbose"] = False
+    try:
+        app(args=argv, prog_name="sibcl-fg")
+    except KeyboardInterrupt:
+        typer.echo("sibcl-fg: interrupted", err=True)
+        raise SystemExit(130) from None
+    except Exception as err:
+        if not _is_expected(err):
+            raise
+        if _state["verbose"]:
+            traceback.print_exc()
+        typer.echo(f"sibcl-fg: error: {err}", err=True)
+        raise SystemExit(EXIT_ERROR) from None
 
 
 if __name__ == "__main__":

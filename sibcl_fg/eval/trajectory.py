@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from sibcl_fg.config import atomic_write_text
+from sibcl_fg.data.oxts import DataError
 
 log = logging.getLogger(__name__)
 
@@ -102,9 +103,9 @@ def _read_table(path: str | Path, allowed_columns: Sequence[int]) -> np.ndarray:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
-        raise ValueError(f"{path}: cannot read trajectory file: {e}") from e
+        raise DataError(f"{path}: cannot read trajectory file: {e}") from e
     except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a text file ({e})") from e
+        raise DataError(f"{path}: not a text file ({e})") from e
     rows: list[list[float]] = []
     ncols: int | None = None
     for lineno, line in enumerate(text.splitlines(), start=1):
@@ -114,12 +115,12 @@ def _read_table(path: str | Path, allowed_columns: Sequence[int]) -> np.ndarray:
         if ncols is None:
             if len(content) not in allowed_columns:
                 want = " or ".join(str(c) for c in allowed_columns)
-                raise ValueError(
+                raise DataError(
                     f"{path}:{lineno}: expected {want} numbers a line, got {len(content)}"
                 )
             ncols = len(content)
         elif len(content) != ncols:
-            raise ValueError(
+            raise DataError(
                 f"{path}:{lineno}: expected {ncols} numbers (as on the first line), "
                 f"got {len(content)}"
             )
@@ -127,12 +128,12 @@ def _read_table(path: str | Path, allowed_columns: Sequence[int]) -> np.ndarray:
             values = [float(tok) for tok in content]
         except ValueError:
             bad = next(tok for tok in content if not _is_float(tok))
-            raise ValueError(f"{path}:{lineno}: not a number: {bad!r}") from None
+            raise DataError(f"{path}:{lineno}: not a number: {bad!r}") from None
         if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"{path}:{lineno}: non-finite value (nan / inf)")
+            raise DataError(f"{path}:{lineno}: non-finite value (nan / inf)")
         rows.append(values)
     if not rows:
-        raise ValueError(f"{path}: no poses in trajectory file")
+        raise DataError(f"{path}: no poses in trajectory file")
     return np.asarray(rows, dtype=np.float64)
 
 
@@ -216,7 +217,7 @@ def write_kitti(path: str | Path, T_world_cam: np.ndarray) -> Path:
 def read_kitti(path: str | Path) -> np.ndarray:
     """Poses (N, 4, 4) of a KITTI trajectory file (12 numbers a line, ``#`` comments allowed).
 
-    Raises ValueError naming the file and line for a malformed file.
+    Raises DataError (a ValueError) naming the file and line for a malformed file.
     """
     rows = _read_table(path, (12,))
     T = np.zeros((len(rows), 4, 4))
@@ -244,12 +245,12 @@ def write_tum(path: str | Path, timestamps_s: np.ndarray, T_world_cam: np.ndarra
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps_s (N,), poses (N, 4, 4)) of a TUM trajectory file (``t x y z qx qy qz qw``;
-    quaternions need not be normalised). Raises ValueError naming the file and line."""
+    quaternions need not be normalised). Raises DataError naming the file and line."""
     rows = _read_table(path, (8,))
     norms = np.linalg.norm(rows[:, 4:8], axis=1)
     bad = np.flatnonzero(norms < 1e-12)
     if bad.size:
-        raise ValueError(f"{path}: zero quaternion on data row {int(bad[0]) + 1}")
+        raise DataError(f"{path}: zero quaternion on data row {int(bad[0]) + 1}")
     return rows[:, 0].copy(), _make_poses(quat_to_rotation(rows[:, 4:8]), rows[:, 1:4])
 
 
@@ -265,12 +266,14 @@ def detect_format(path: str | Path) -> str:
                 for fmt, n in _FMT_COLUMNS.items():
                     if len(content) == n:
                         return fmt
-                raise ValueError(
+                raise DataError(
                     f"{path}:{lineno}: {len(content)} columns: neither KITTI (12) nor TUM (8)"
                 )
     except OSError as e:
-        raise ValueError(f"{path}: cannot read trajectory file: {e}") from e
-    raise ValueError(f"{path}: no poses in trajectory file")
+        raise DataError(f"{path}: cannot read trajectory file: {e}") from e
+    except UnicodeDecodeError as e:
+        raise DataError(f"{path}: not a text file ({e})") from e
+    raise DataError(f"{path}: no poses in trajectory file")
 
 
 def read_trajectory(path: str | Path, fmt: str = "auto") -> tuple[np.ndarray | None, np.ndarray]:
@@ -502,7 +505,7 @@ def _match(
     if t_gt is not None and t_est is not None:
         i_gt, i_est = associate(t_gt, t_est, max_dt_s)
         if i_gt.size == 0:
-            raise ValueError(
+            raise DataError(
                 f"no timestamps of {est_path} within {max_dt_s} s of those of {gt_path}"
             )
         if i_gt.size < len(T_est):
@@ -515,7 +518,7 @@ def _match(
             )
         return T_gt[i_gt], T_est[i_est]
     if len(T_gt) != len(T_est):
-        raise ValueError(
+        raise DataError(
             f"without timestamps poses are matched by index, but {gt_path} has {len(T_gt)} "
             f"poses and {est_path} has {len(T_est)}"
         )
@@ -556,7 +559,7 @@ def compare(
         alignment = None
         if align:
             if len(G) < 2:
-                raise ValueError(f"{est_path}: alignment needs at least 2 matched poses")
+                raise DataError(f"{est_path}: alignment needs at least 2 matched poses")
             R, t, _ = align_umeyama(E[:, :3, 3], G[:, :3, 3])
             E = apply_alignment(E, R, t)
             alignment = {"R": R.tolist(), "t_m": t.tolist()}
