@@ -1,20 +1,32 @@
 #!/bin/bash
-# Generate the synthetic worlds of the bundled model's training and evaluation.
-#   scripts/gen_worlds.sh train   # 6 towns, seeds 101-106, 2 drives x 150 frames -> data/train/
-#   scripts/gen_worlds.sh eval    # 3 held-out towns, seeds 201-203, 1 drive x 120 frames -> data/eval/
-# (the demo uses seeds 301+). Each finished world is moved into place, so a rerun resumes.
+# Generate the synthetic worlds of training, validation and held-out evaluation.
+#   scripts/gen_worlds.sh train   # 12 towns (4 per style), seeds 101-112, 2 drives x 150 frames
+#                                 # (seeds chosen so that no two share a date folder: merged)
+#   scripts/gen_worlds.sh val     # 3 validation towns, seeds 201-203, 1 drive x 120 frames
+#   scripts/gen_worlds.sh test    # 9 held-out towns (3 per style), seeds 401-409, 1 drive x 120
+# Models and settings are chosen on `val` only; `test` is reported, never tuned on. The demo
+# uses seeds 301+. Each finished world is moved into place, so a rerun resumes; JOBS=2 runs
+# two towns at once.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 case "${1:-}" in
-  train) specs="suburb:101 downtown:102 rural:103 suburb:104 downtown:105 rural:106"; args="--drives 2 --frames 150" ;;
-  eval) specs="suburb:201 downtown:202 rural:203"; args="--drives 1 --frames 120" ;;
-  *) echo "usage: $0 train|eval" >&2; exit 2 ;;
+  train) specs="downtown:101 suburb:105 rural:109 downtown:102 suburb:106 rural:110
+                downtown:103 suburb:107 rural:111 downtown:104 suburb:108 rural:112"
+         args="--drives 2 --frames 150" ;;
+  val) specs="suburb:201 downtown:202 rural:203"; args="--drives 1 --frames 120" ;;
+  test) specs="suburb:401 downtown:402 rural:403 suburb:404 downtown:405 rural:406
+               suburb:407 downtown:408 rural:409"; args="--drives 1 --frames 120" ;;
+  *) echo "usage: $0 train|val|test" >&2; exit 2 ;;
 esac
-for spec in $specs; do
-  style=${spec%%:*}; seed=${spec##*:}
-  out=data/$1/${style}_${seed}
-  [ -f "$out/world.json" ] && continue
-  nice -n 10 .venv/bin/sibcl-fg synth --town "$style" --seed "$seed" $args --size 400 \
-    --out "$out.tmp" > "data/gen_$1_${style}_${seed}.log" 2>&1
-  rm -rf "$out" && mv "$out.tmp" "$out"
-done
+mkdir -p "data/$1"
+gen() {
+  local style=${1%%:*} seed=${1##*:}
+  local out=data/$2/${style}_${seed}
+  [ -f "$out/world.json" ] && return 0
+  rm -rf "$out.tmp"
+  nice -n 10 .venv/bin/sibcl-fg synth --town "$style" --seed "$seed" $3 --size 400 \
+    --out "$out.tmp" > "data/gen_$2_${style}_${seed}.log" 2>&1
+  mv "$out.tmp" "$out"
+}
+export -f gen
+printf '%s\n' $specs | xargs -P "${JOBS:-1}" -I{} bash -c "gen {} $1 '$args'"

@@ -246,6 +246,13 @@ def load_state_checked(
     diffs = []
     if requested_config is not None:
         diffs = config_differences(ckpt.get("model_config", {}), requested_config)
+    # parameters added after a checkpoint was written start at the model's defaults
+    state = dict(ckpt["model"])
+    own = _unwrap(model).state_dict()
+    for key in getattr(_unwrap(model), "optional_state_keys", ()):
+        if key not in state and key in own:
+            state[key] = own[key]
+    ckpt = {**ckpt, "model": state}
     bad = state_dict_mismatches(model, ckpt["model"])
     if any(bad.values()):
         msg = f"{source}: the checkpoint's model does not fit the requested model config"

@@ -86,6 +86,12 @@ CSV_COLUMNS: tuple[str, ...] = (
     "gt_yaw_deg",
     "gafe_ms",  # per-frame share of the batch's GaFE time
     "lm_ms",  # per-frame share of the batch's LM time
+    "east_m",  # final error in the map frame: estimate - truth of the IMU position, east (m)
+    "north_m",  # north (m)
+    "gt_heading_deg",  # true camera heading, deg, 0 = east, counter-clockwise
+    "quality",  # fix quality in [0, 1] (search peak mass; 1 in the paper's mode)
+    "cost",  # final weighted LM cost
+    "search_ms",  # per-frame share of the batch's search time
 )
 
 
@@ -185,10 +191,18 @@ def frame_errors(batch: Sample, pose: torch.Tensor) -> dict[str, np.ndarray]:
     heading = heading_of(T_gt.R, 2)
     lat, lon = lateral_longitudinal(T_est.t[..., :2] - T_gt.t[..., :2], heading)
     yaw = torch.rad2deg(wrap_angle(est.yaw - gt.yaw))
+    d_en = est.xy - gt.xy
+
+    def np1(t: torch.Tensor) -> np.ndarray:
+        return t.detach().cpu().double().numpy().reshape(-1)
+
     return {
-        "lateral": lat.detach().cpu().double().numpy().reshape(-1),
-        "longitudinal": lon.detach().cpu().double().numpy().reshape(-1),
-        "yaw_deg": yaw.detach().cpu().double().numpy().reshape(-1),
+        "lateral": np1(lat),
+        "longitudinal": np1(lon),
+        "yaw_deg": np1(yaw),
+        "east": np1(d_en[..., 0]),
+        "north": np1(d_en[..., 1]),
+        "heading_deg": np1(torch.rad2deg(heading)),
     }
 
 
@@ -241,6 +255,9 @@ def records_of_batch(
         return v / max(n, 1)
 
     gafe, lm = per_frame_ms("gafe_ms"), per_frame_ms("lm_ms")
+    search_ms = per_frame_ms("search_ms")
+    quality = _as_numpy(pred.get("quality"), (n,), float("nan"))
+    cost = _as_numpy(pred.get("cost"), (n,), float("nan"))
     est_lat, est_lon = _latlon(batch, pose[:, :2].numpy())
     gt_pose = batch.pose_gt.data.detach().cpu().double().reshape(n, 3).numpy()
     gt_lat, gt_lon = _latlon(batch, gt_pose[:, :2])
@@ -272,6 +289,12 @@ def records_of_batch(
             "gt_yaw_deg": math.degrees(float(gt_pose[i, 2])),
             "gafe_ms": gafe,
             "lm_ms": lm,
+            "east_m": float(final["east"][i]),
+            "north_m": float(final["north"][i]),
+            "gt_heading_deg": float(final["heading_deg"][i]),
+            "quality": float(quality[i]),
+            "cost": float(cost[i]),
+            "search_ms": search_ms,
             "loss": loss,
         })  # fmt: skip
     return out
@@ -440,6 +463,7 @@ def resolve_eval_config(
         base["layout"] = data["layout"]
     sample = dict(data.get("sample") or {})
     sample.pop("init", None)
+    sample.pop("crop_jitter_m", None)  # the paper's protocol: the crop at the GPS point
     init: dict[str, Any] = {"seed": int(init_seed)}
     if init_lateral_m is not None:
         init["lateral_m"] = float(init_lateral_m)

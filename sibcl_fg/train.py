@@ -28,6 +28,7 @@ gathered, and only rank 0 writes files. ``batch_size`` is per process.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -60,6 +61,9 @@ class DataConfig:
     sample: SampleConfig = field(default_factory=SampleConfig)  # image / crop sizes, points
     options: dict[str, Any] = field(default_factory=dict)  # more dataset config keys, all splits
     train_options: dict[str, Any] = field(default_factory=dict)  # training split only (augment)
+    # m: validation keeps the paper's protocol (crop at the GPS point) whatever
+    # sample.crop_jitter_m the training split uses
+    val_crop_jitter_m: float = 0.0
 
 
 @dataclass
@@ -113,7 +117,10 @@ def seed_everything(seed: int) -> None:
 
 def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str, Any]:
     """The dataset config dict of one split (``make_dataset(data.dataset, ...)``)."""
-    d: dict[str, Any] = {"root": data.root, "split": split, "sample": data.sample}
+    sample = data.sample
+    if not train:
+        sample = dataclasses.replace(sample, crop_jitter_m=float(data.val_crop_jitter_m))
+    d: dict[str, Any] = {"root": data.root, "split": split, "sample": sample}
     if data.layout is not None:
         d["layout"] = data.layout
     d = deep_merge(d, dict(data.options))

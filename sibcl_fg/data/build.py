@@ -53,7 +53,27 @@ class SampleConfig:
     sat_size_px: int = 512  # px, side of the satellite crop (the paper uses 1280)
     min_depth_m: float = 0.5  # m, camera z of the nearest kept point
     max_depth_m: float = 120.0  # m, camera z of the farthest kept point
+    # m: the satellite crop is centred on a point drawn uniformly in +-crop_jitter_m (east and
+    # north) around the GPS position, independently of the prior, so that the crop centre
+    # tells nothing (training: 10; the paper's evaluation protocol: 0, the GPS point)
+    crop_jitter_m: float = 0.0
     init: InitPoseConfig = field(default_factory=InitPoseConfig)
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import ConfigError
+
+        checks = {
+            "n_points": self.n_points >= 1,
+            "sat_size_px": self.sat_size_px >= 16,
+            "min_depth_m": 0.0 <= self.min_depth_m < self.max_depth_m,
+            "crop_jitter_m": 0.0 <= self.crop_jitter_m <= 100.0,
+        }
+        for key, ok in checks.items():
+            if not ok:
+                raise ConfigError(
+                    f"sample.{key}: out of range ({getattr(self, key)!r}; n_points >= 1, "
+                    "sat_size_px >= 16, 0 <= min_depth_m < max_depth_m, 0 <= crop_jitter_m <= 100)"
+                )
 
 
 def frame_key(ids: dict[str, Any]) -> str:

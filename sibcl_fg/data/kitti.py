@@ -591,14 +591,30 @@ class KittiCVLDataset(Dataset):
     def calib(self, date: str) -> KittiCalib:
         return self._calibs[date]
 
-    def satellite_crop(self, f: SplitFrame, lat: float, lon: float) -> SatCrop:
-        """The crop of ``sample.sat_size_px`` around the frame's GPS position."""
+    def satellite_crop(
+        self, f: SplitFrame, lat: float, lon: float, draw_key: str | None = None
+    ) -> SatCrop:
+        """The crop of ``sample.sat_size_px`` around the frame's GPS position, or, with
+        ``sample.crop_jitter_m > 0``, around a point drawn uniformly in that box around it
+        (east, north; per frame key ``draw_key`` and ``sample.init.seed``, stream 2)."""
         size = int(self.cfg.sample.sat_size_px)
+        jitter = float(self.cfg.sample.crop_jitter_m)
+        c_lat, c_lon = lat, lon
+        if jitter > 0:
+            rng = frame_rng(draw_key or f.key, self.cfg.sample.init.seed, stream=2)
+            de, dn = rng.uniform(-jitter, jitter, 2)
+            c_lat, c_lon, _ = LocalFrame(lat, lon).to_latlon(np.array([de, dn, 0.0]))
+            c_lat, c_lon = float(c_lat), float(c_lon)
         m = self._map
         if isinstance(m, PatchMap):
-            return m.center_crop(m.patch(f.date, f.drive, f.frame, lat, lon), size)
+            patch = m.patch(f.date, f.drive, f.frame, lat, lon)
+            if jitter <= 0:
+                return m.center_crop(patch, size)
+            u, v = (float(x) for x in patch.latlon_to_uv(c_lat, c_lon))
+            half = (size - 1) / 2.0
+            return patch.sub_crop(math.floor(u - half + 0.5), math.floor(v - half + 0.5), size)
         assert m is not None
-        return m.crop(lat, lon, size)
+        return m.crop(c_lat, c_lon, size)
 
     def _in_depth_range(self, points: np.ndarray, calib: KittiCalib) -> np.ndarray:
         """The scan points whose camera depth can pass ``build_sample``'s depth test.
@@ -628,12 +644,12 @@ class KittiCVLDataset(Dataset):
         lat, lon, _, roll, pitch, yaw = (float(v) for v in oxts[:6])
         calib = self._calibs[f.date]
         points = self._in_depth_range(points, calib)
-        sat = self.satellite_crop(f, lat, lon)
         draw_key = f.key
         rng = None
         if self.cfg.vary_per_epoch and self.epoch:
             draw_key = f"{f.key}#epoch{self.epoch}"
             rng = frame_rng(draw_key, self.cfg.sample.init.seed, stream=1)
+        sat = self.satellite_crop(f, lat, lon, draw_key)
         ids = {
             "dataset": "kitti",
             "key": f.key,

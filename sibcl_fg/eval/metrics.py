@@ -81,6 +81,41 @@ def axis_stats(errors: Any, thresholds: Sequence[float]) -> dict[str, Any]:
     }
 
 
+LOST_M = 5.0
+"""m: a frame whose position error exceeds this is lost (share reported next to the medians)."""
+
+
+def bootstrap_ci(
+    values: Any, stat: Any = np.median, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float | None, float | None]:
+    """Percentile bootstrap interval of ``stat`` over the frames (resampled with replacement;
+    a fixed ``seed`` makes it reproducible). ``(None, None)`` for fewer than 2 finite values."""
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    a = a[~np.isnan(a)]
+    if a.size < 2:
+        return None, None
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, a.size, size=(int(n_boot), a.size))
+    boot = np.asarray(stat(a[idx], axis=1), dtype=np.float64)
+    lo, hi = np.percentile(boot, [50 * (1 - level), 50 * (1 + level)])
+    return _num(lo), _num(hi)
+
+
+def signed_stats(values: Any) -> dict[str, Any]:
+    """Median and mean of signed errors with 95 % bootstrap intervals (the bias of an axis)."""
+    a = np.asarray(values, dtype=np.float64).reshape(-1)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        none = [None, None]
+        return {"median": None, "mean": None, "ci95_median": none, "ci95_mean": list(none)}
+    return {
+        "median": _num(np.median(a)),
+        "mean": _num(np.mean(a)),
+        "ci95_median": list(bootstrap_ci(a, np.median)),
+        "ci95_mean": list(bootstrap_ci(a, np.mean)),
+    }
+
+
 def _thresholds(axis: str) -> tuple[float, ...]:
     return YAW_THRESHOLDS_DEG if axis == "yaw" else POSITION_THRESHOLDS_M
 
@@ -149,7 +184,14 @@ def metrics_dict(
         "p90": {axis: stats[axis]["p90"] for axis in AXES},
         "mean": {axis: stats[axis]["mean"] for axis in AXES},
         "max": {axis: stats[axis]["max"] for axis in AXES},
+        "ci95_median": {
+            axis: list(bootstrap_ci(_abs_errors(final[axis]), np.median)) for axis in AXES
+        },
+        "signed": {axis: signed_stats(final[axis]) for axis in AXES},
     }
+    pos = np.hypot(_abs_errors(lateral), _abs_errors(longitudinal))
+    out["lost_pct"] = float(100.0 * np.count_nonzero(pos > LOST_M) / max(pos.size, 1))
+    out["position_median_m"] = _num(np.median(pos)) if pos.size else None
     initial = {"lateral": init_lateral, "longitudinal": init_longitudinal, "yaw": init_yaw_deg}
     if all(v is not None for v in initial.values()):
         init_stats = {axis: axis_stats(initial[axis], _thresholds(axis)) for axis in AXES}
@@ -229,6 +271,9 @@ def print_table(rows: Mapping[str, Mapping[str, Any]], title: str = "Table I", c
 
 __all__ = [
     "AXES",
+    "LOST_M",
+    "bootstrap_ci",
+    "signed_stats",
     "POSITION_THRESHOLDS_M",
     "TABLE_COLUMNS",
     "YAW_THRESHOLDS_DEG",

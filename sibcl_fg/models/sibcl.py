@@ -25,6 +25,7 @@ valid at both P_init and P_gt, beta from L_RPRB(P_init); the batch mean is retur
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,6 +38,7 @@ from sibcl_fg.config import ConfigError
 from sibcl_fg.data.sample import Sample
 from sibcl_fg.geometry.camera import Camera
 from sibcl_fg.solver.lm import LevelInput, LMSolver, SolverConfig
+from sibcl_fg.solver.search import SearchConfig, SearchResult, pose_search, truth_nll
 
 from .gafe import GaFE, check_levels, sample_image_points
 from .losses import RPRB_ROBUST_PX, pab_beta, pab_loss, point_costs, reprojection_loss
@@ -50,6 +52,9 @@ FLAT_GROUND_SEED = 0
 
 ENCODERS = ("light", "vgg16", "vgg19")
 POINT_SOURCES = ("lidar", "flat_ground")
+MODES = ("search", "lm")
+"""``search``: exhaustive search on level ``search_level``, then LM on the finer levels;
+``lm``: the paper's LM from the prior over all levels."""
 
 
 @dataclass
@@ -63,6 +68,11 @@ class ModelConfig:
     shared_weights: bool = True  # one GaFE for both views (paper); False = ablation
     points: str = "lidar"  # "lidar" | "flat_ground" (plane 1.65 m below the camera)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    mode: str = "search"  # "search" (global search, then LM) | "lm" (paper: LM from the prior)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    search_level: int = 0  # pyramid level of the search (0 = coarsest); LM on the finer ones
+    search_weight: float = 1.0  # weight of the search's NLL in the training loss
+    min_quality: float = 0.0  # a fix whose quality (search peak mass) is lower is `failed`
     pab: bool = True  # the pose-aware branch loss
     pab_alpha: float = 10.0
     beta_low: float = 10.0  # px, mean reprojection distance at the prior: below -> beta = 0
@@ -82,6 +92,18 @@ class ModelConfig:
             check_levels(self.strides, self.channels)
         except ValueError as err:
             raise ConfigError(f"strides/channels: {err}") from err
+        if self.mode not in MODES:
+            raise ConfigError(f"mode: expected one of {list(MODES)}, got {self.mode!r}")
+        if not 0 <= int(self.search_level) < len(self.strides) - (self.mode == "search"):
+            raise ConfigError(
+                f"search_level: {self.search_level} leaves no finer level for the LM "
+                f"(strides {list(self.strides)})"
+            )
+        if self.search_weight < 0 or not 0.0 <= self.min_quality <= 1.0:
+            raise ConfigError(
+                "search_weight must be >= 0 and min_quality in [0, 1], got "
+                f"{self.search_weight} / {self.min_quality}"
+            )
         if not self.beta_low <= self.beta_high:
             raise ConfigError(f"beta_low ({self.beta_low}) must be <= beta_high ({self.beta_high})")
 
@@ -129,12 +151,16 @@ def _sync(t: torch.Tensor) -> None:
 class SIBCLModel(nn.Module):
     """GaFE (shared or separate) + LMSolver; see the module docstring."""
 
+    optional_state_keys = ("search_log_tau",)  # absent from checkpoints of older versions
+
     def __init__(self, cfg: ModelConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg = cfg or ModelConfig()
         self.gafe = GaFE.from_config(cfg)
         self.gafe_sat = None if cfg.shared_weights else GaFE.from_config(cfg)
         self.solver = LMSolver(cfg.solver, n_levels=len(cfg.strides))
+        # log of the search softmax temperature (learned; unused in mode "lm")
+        self.search_log_tau = nn.Parameter(torch.tensor(math.log(cfg.search.tau_init)))
 
     # ------------------------------------------------------------------ helpers
     def count_parameters(self, trainable_only: bool = False) -> int:
@@ -198,13 +224,26 @@ class SIBCLModel(nn.Module):
 
         S = int(sat.shape[-1])
         t2 = time.perf_counter()
-        res = self.solver(points_level, mask, batch.sat_proj, S, batch.pose_init.data, levels)
-        _sync(res.pose)
+        search, start, first = None, batch.pose_init.data, 0
+        if self.cfg.mode == "search":
+            search = self.search(levels, points_level, mask, batch, S)
+            start, first = search.poses[:, 0].detach(), int(self.cfg.search_level) + 1
         t3 = time.perf_counter()
+        res = self._refine(points_level, mask, batch, S, start, levels, first, search)
+        _sync(res.pose)
+        t4 = time.perf_counter()
+        quality = self.quality(search, res)
+        failed = res.failed | (quality < self.cfg.min_quality)
+        if search is not None:
+            failed = failed | search.failed
         return {
             "pose": res.pose,
-            "failed": res.failed,
+            "failed": failed,
             "covariance": res.covariance,
+            "quality": quality,
+            "cost": res.cost,
+            "search": search,
+            "pose_start": start,
             "iterates": res.iterates,
             "level_poses": res.level_poses,
             "solver": res,
@@ -213,8 +252,75 @@ class SIBCLModel(nn.Module):
             "points_level": points_level,
             "points_mask": mask,
             "sat_size_px": S,
-            "timing": {"gafe_ms": (t1 - t0) * 1e3, "lm_ms": (t3 - t2) * 1e3},
+            "timing": {
+                "gafe_ms": (t1 - t0) * 1e3,
+                "search_ms": (t3 - t2) * 1e3,
+                "lm_ms": (t4 - t3) * 1e3,
+            },
         }
+
+    def search(
+        self,
+        levels: list[LevelInput],
+        points_level: torch.Tensor,
+        mask: torch.Tensor,
+        batch: Sample,
+        sat_size_px: int,
+        window_m: torch.Tensor | None = None,
+    ) -> SearchResult:
+        """The exhaustive search around ``batch.pose_init`` on level ``cfg.search_level``."""
+        lv = levels[int(self.cfg.search_level)]
+        return pose_search(lv.F_sat, lv.A_sat, lv.f_grd, lv.a_grd, lv.grd_valid, points_level,
+                           mask, batch.pose_init.data, batch.sat_proj, sat_size_px,
+                           self.cfg.search, self.search_log_tau.exp(), window_m)  # fmt: skip
+
+    def _refine(
+        self,
+        points_level: torch.Tensor,
+        mask: torch.Tensor,
+        batch: Sample,
+        S: int,
+        start: torch.Tensor,
+        levels: list[LevelInput],
+        first: int,
+        search: SearchResult | None,
+    ) -> Any:
+        """LM from ``start``; at test time with ``search.refine_top_k > 1`` from each of the
+        top hypotheses, keeping the lowest final cost per element."""
+        k = int(self.cfg.search.refine_top_k)
+        if search is None or k <= 1 or self.training:
+            return self.solver(points_level, mask, batch.sat_proj, S, start, levels, first)
+        B = start.shape[0]
+        starts = search.poses[:, :k].detach()
+        k = starts.shape[1]
+        valid = torch.isfinite(search.peak_logits[:, :k])
+        starts = torch.where(valid[..., None], starts, start[:, None])
+
+        def rep(t: torch.Tensor) -> torch.Tensor:
+            return t.repeat_interleave(k, 0)
+
+        lv_k = [LevelInput(*(rep(getattr(lv, f.name)) for f in dataclasses.fields(lv)))
+                for lv in levels]  # fmt: skip
+        proj = type(batch.sat_proj)(rep(batch.sat_proj.data))
+        res = self.solver(rep(points_level), rep(mask), proj, S, starts.reshape(B * k, 3),
+                          lv_k, first)  # fmt: skip
+        cost = torch.where(res.failed | ~valid.reshape(-1), torch.full_like(res.cost, math.inf),
+                           res.cost).reshape(B, k)  # fmt: skip
+        best = cost.argmin(-1)
+        pick = torch.arange(B, device=best.device) * k + best
+        res.pose, res.failed = res.pose[pick], res.failed[pick]
+        res.covariance, res.cost = res.covariance[pick], res.cost[pick]
+        res.level_poses = [p[pick] for p in res.level_poses]
+        res.iterates = [p[pick] for p in res.iterates]
+        return res
+
+    @staticmethod
+    def quality(search: SearchResult | None, res: Any) -> torch.Tensor:
+        """(B,) in [0, 1]: the search's probability mass around its best peak (1 without a
+        search: the paper's mode has no such score)."""
+        if search is None:
+            return torch.ones_like(res.pose[:, 0])
+        return search.peak_mass.to(res.pose.dtype)
 
     @torch.no_grad()
     def predict(
@@ -240,6 +346,12 @@ class SIBCLModel(nn.Module):
 
         level_poses = pred["level_poses"] or [pred["pose"]]
         l_rprb = torch.stack([rprb(p) for p in level_poses]).mean(0)
+        search = pred.get("search")
+        if search is not None:
+            l_search, _ = truth_nll(search, init.to(torch.float64), gt.to(torch.float64))
+            l_search = l_search.to(l_rprb.dtype)
+        else:
+            l_search = torch.zeros_like(l_rprb)
         l_init = rprb(init).detach()
         beta = pab_beta(l_init, cfg.beta_low, cfg.beta_high)
         if cfg.pab:
@@ -256,12 +368,13 @@ class SIBCLModel(nn.Module):
             l_pab = torch.where(common.any(-1), l_pab, torch.zeros_like(l_pab))
         else:
             l_pab = torch.zeros_like(l_rprb)
-        per = l_rprb + beta * l_pab
+        per = l_rprb + beta * l_pab + cfg.search_weight * l_search
         ok = torch.isfinite(per)
         total = torch.where(ok, per, torch.zeros_like(per)).sum() / ok.sum().clamp(min=1)
         return {
             "total": total,
             "rprb": l_rprb.detach().mean(),
+            "search_nll": l_search.detach().mean(),
             "pab": l_pab.detach().mean(),
             "beta": beta.mean(),
             "rprb_init": l_init.mean(),

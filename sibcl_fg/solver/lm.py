@@ -663,13 +663,17 @@ class LMSolver(nn.Module):
         sat_size_px: int,
         pose_init: Tensor,
         levels: list[LevelInput],
+        first_level: int = 0,
     ) -> SolverResult:
+        """Refine ``pose_init`` over ``levels[first_level:]`` (all levels must be given, so
+        that each keeps its own damping; a coarse search may replace the first ones)."""
+        args = (points_level, points_mask, sat_proj, sat_size_px, pose_init, levels, first_level)
         if self.num_threads is None or self.num_threads == torch.get_num_threads():
-            return self._solve(points_level, points_mask, sat_proj, sat_size_px, pose_init, levels)
+            return self._solve(*args)
         before = torch.get_num_threads()
         torch.set_num_threads(self.num_threads)
         try:
-            return self._solve(points_level, points_mask, sat_proj, sat_size_px, pose_init, levels)
+            return self._solve(*args)
         finally:
             torch.set_num_threads(before)
 
@@ -681,10 +685,13 @@ class LMSolver(nn.Module):
         sat_size_px: int,
         pose_init: Tensor,
         levels: list[LevelInput],
+        first_level: int = 0,
     ) -> SolverResult:
         cfg = self.cfg
         if len(levels) != self.n_levels:
             raise ValueError(f"expected {self.n_levels} levels, got {len(levels)}")
+        if not 0 <= int(first_level) < self.n_levels:
+            raise ValueError(f"first_level must be in [0, {self.n_levels}), got {first_level}")
         if pose_init.ndim != 2 or pose_init.shape[-1] != 3:
             raise ValueError(f"pose_init must be (B, 3), got {tuple(pose_init.shape)}")
         dt = pose_init.dtype
@@ -703,6 +710,8 @@ class LMSolver(nn.Module):
         system: LevelSystem | None = None
         level_in = pose
         for li, level in enumerate(levels):
+            if li < first_level:
+                continue
             system = LevelSystem(
                 level,
                 points,

@@ -431,3 +431,39 @@ def test_sequence_skips_broken_frames_with_a_warning(synth_root, tmp_path, caplo
     assert [f.index for f in KittiSequence(w, date, drive, verify_images="header")] == [4]
     seq3 = KittiSequence(w, date, drive, verify_images="decode")
     assert list(seq3) == [] and len(seq3.skipped) == 5
+
+
+# --------------------------------------------------------------------------- crop jitter
+def test_crop_jitter_moves_the_crop_not_the_georeference(synth_root):
+    """With sample.crop_jitter_m the crop centre is drawn around the GPS point (per frame and
+    epoch, the same in every layout); the true pose then sits off-centre by the draw, and
+    the LiDAR points still land on the truth."""
+
+    def ds(layout: str, jitter: float, **kw) -> KittiCVLDataset:
+        sample = SampleConfig(n_points=2000, crop_jitter_m=jitter)
+        return KittiCVLDataset(KittiCVLConfig(root=synth_root, split="test1", layout=layout,
+                                              sample=sample, **kw))  # fmt: skip
+
+    centred = ds("patches", 0.0)[1]
+    a, b = ds("patches", 10.0)[1], ds("tiles", 10.0)[1]
+    off = a.pose_gt.xy.double()
+    assert float(off.abs().max()) <= 10.0 + float(a.sat_proj.gamma)
+    assert float(off.norm()) > 1.0  # moved (a draw within 1 m has probability ~1 %)
+    torch.testing.assert_close(b.pose_gt.data, a.pose_gt.data, atol=1e-4, rtol=0)
+    assert (b.satellite - a.satellite).abs().mean() < 0.02
+    # the frame's true GPS position is the same point of the world: the two crops' local
+    # frames differ by the jitter
+    la, lo, _ = LocalFrame(*a.sat_center_latlon.tolist()).to_latlon(off.numpy())
+    lc, oc, _ = LocalFrame(*centred.sat_center_latlon.tolist()).to_latlon(
+        centred.pose_gt.xy.double().numpy()
+    )
+    assert abs(float(la) - float(lc)) < 1e-7 and abs(float(lo) - float(oc)) < 1e-7
+    r = truth_check(a, synth_root, oxts_alt(ds("patches", 10.0), 1))
+    assert r["high_on_object"] >= 0.98 and r["low_on_ground"] >= 0.95, r
+    # reproducible per frame, redrawn per epoch
+    assert torch.equal(ds("patches", 10.0)[1].pose_gt.data, a.pose_gt.data)
+    v = ds("patches", 10.0, vary_per_epoch=True)
+    v.set_epoch(1)
+    assert not torch.allclose(v[1].pose_gt.data, a.pose_gt.data)
+    with pytest.raises(Exception, match="crop_jitter_m"):
+        SampleConfig(crop_jitter_m=-1.0)

@@ -19,7 +19,8 @@ from sibcl_fg.models.sibcl import FLAT_GROUND_HEIGHT_M, flat_ground_points
 from sibcl_fg.solver.lm import SolverConfig
 
 R_CAM2IMU = torch.tensor([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # camera (x right, y down, z fwd)
-SMALL = {"channels": (16, 16, 8), "solver": SolverConfig(iterations=5)}
+SMALL = {"channels": (16, 16, 8), "solver": SolverConfig(iterations=5), "mode": "lm"}
+SEARCH = {**SMALL, "mode": "search"}
 
 
 def make_sample(
@@ -94,7 +95,7 @@ def test_forward_keys_and_shapes() -> None:
             assert a.shape == (B, 1, math.ceil(h / s), math.ceil(w / s))
     lv = pred["levels"][-1]
     assert lv.f_grd.shape == (B, N, 8) and lv.a_grd.shape == (B, N) and lv.grd_valid.all()
-    assert set(pred["timing"]) == {"gafe_ms", "lm_ms"} and all(
+    assert set(pred["timing"]) == {"gafe_ms", "search_ms", "lm_ms"} and all(
         v >= 0 for v in pred["timing"].values()
     )
     loss = model.loss(batch, pred)
@@ -218,7 +219,7 @@ def test_tiny_model_overfits_two_synthetic_samples(tiny_world: Path) -> None:
     assert len(ds) >= 2
     batch = collate_samples([ds[0], ds[1]])
     torch.manual_seed(0)
-    model = SIBCLModel(ModelConfig(channels=(16, 16, 8), solver=SolverConfig(iterations=5)))
+    model = SIBCLModel(ModelConfig(**SMALL))
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     losses = []
     for _ in range(30):
@@ -237,3 +238,57 @@ def test_tiny_model_overfits_two_synthetic_samples(tiny_world: Path) -> None:
     pos = torch.hypot(err["lateral"], err["longitudinal"])
     pos0 = torch.hypot(init_err["lateral"], init_err["longitudinal"])
     assert bool((pos < 0.5 * pos0).all()), (pos, pos0)
+
+
+def test_search_mode_searches_then_refines_the_finer_levels() -> None:
+    torch.manual_seed(0)
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    model = SIBCLModel(ModelConfig(**SEARCH))
+    pred = model(batch)
+    res = pred["search"]
+    assert res is not None and res.poses.shape == (2, 3, 3) and not res.failed.any()
+    # the LM starts from the search's best hypothesis and runs the two finer levels only
+    assert torch.equal(pred["pose_start"], res.poses[:, 0])
+    assert len(pred["level_poses"]) == 2
+    assert pred["quality"].shape == (2,) and bool(
+        ((pred["quality"] >= 0) & (pred["quality"] <= 1)).all()
+    )
+    loss = model.loss(batch, pred)
+    assert float(loss["search_nll"]) > 0
+    loss["total"].backward()
+    assert model.search_log_tau.grad is not None and float(model.search_log_tau.grad.abs()) > 0
+    coarse = model.gafe.adapt[0].weight.grad  # the coarse level is trained by the search
+    assert coarse is not None and float(coarse.abs().sum()) > 0
+    # top-k refinement at test time keeps, per element, the hypothesis of lowest final cost
+    model.eval()
+    model.cfg.search.refine_top_k = 3
+    out = model.predict(batch)
+    assert out["pose"].shape == (2, 3) and torch.isfinite(out["pose"]).all()
+    single = SIBCLModel(ModelConfig(**SEARCH))
+    single.load_state_dict(model.state_dict())
+    single.eval()
+    one = single.predict(batch)
+    assert bool((out["cost"] <= one["cost"] + 1e-5).all())
+
+
+def test_search_mode_fails_cleanly_and_min_quality_marks_fixes_failed() -> None:
+    batch = collate_samples(
+        [make_sample(seed=0), make_sample(seed=1, n_valid=5), make_sample(seed=2, n_valid=0)]
+    )
+    model = SIBCLModel(ModelConfig(**SEARCH))
+    pred = model(batch)
+    assert pred["failed"].tolist() == [False, True, True]
+    assert torch.isfinite(pred["pose"]).all()
+    assert torch.isfinite(model.loss(batch, pred)["total"])
+    strict = SIBCLModel(ModelConfig(**SEARCH, min_quality=1.0))
+    assert bool(strict(batch)["failed"].all())
+
+
+def test_old_checkpoints_without_the_search_temperature_still_load(tmp_path: Path) -> None:
+    from sibcl_fg.checkpoint import load_state_checked
+
+    model = SIBCLModel(ModelConfig(**SEARCH))
+    state = {k: v for k, v in model.state_dict().items() if k != "search_log_tau"}
+    other = SIBCLModel(ModelConfig(**SEARCH))
+    load_state_checked(other, {"model": state, "model_config": {}})
+    assert torch.equal(other.search_log_tau, model.search_log_tau)

@@ -1,0 +1,169 @@
+"""Whether a fix's confidence means something: ranking (AUC), consistency (NEES), reliability.
+
+* :func:`auc`: the area under the ROC curve of a score for a binary outcome (Mann-Whitney U
+  with ties counted half), e.g. quality against "position error < 1 m". 0.5 = no information.
+* :func:`nees`: normalised estimation error squared ``e^T P^-1 e`` of 3-DoF errors
+  ``(east m, north m, yaw rad)`` under covariances ``P``; for a consistent estimator it follows
+  a chi-square law with 3 degrees of freedom (median 2.37, mean 3).
+* :func:`fit_cov_scale`: the factor ``s`` on ``P`` that brings the median NEES of the kept
+  fixes to the chi-square median (a robust calibration; the mean is ruled by the lost fixes).
+* :func:`reliability_table`: fixes binned by predicted position sigma, with the measured RMS
+  and median position error per bin (a calibrated sigma lies on the diagonal).
+* :func:`confidence_report`: all of it for per-frame records of ``sibcl-fg evaluate``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+CHI2_3_MEDIAN = 2.365973884375338
+"""Median of the chi-square distribution with 3 degrees of freedom."""
+GOOD_FIX_M = 1.0
+"""m: a fix is good when its position error is below this (the AUC's positive class)."""
+
+
+def auc(score: Any, positive: Any) -> float | None:
+    """ROC AUC of ``score`` (higher = more confident) for ``positive`` (bool); None when a class
+    is empty. Non-finite scores rank lowest."""
+    s = np.asarray(score, dtype=np.float64).reshape(-1)
+    y = np.asarray(positive, dtype=bool).reshape(-1)
+    if s.size != y.size:
+        raise ValueError(f"score has {s.size} entries, positive {y.size}")
+    s = np.where(np.isfinite(s), s, -np.inf)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(s.size, dtype=np.float64)
+    sorted_s = s[order]
+    # average ranks over ties
+    _, first, counts = np.unique(sorted_s, return_index=True, return_counts=True)
+    avg = first + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(avg, counts)
+    u = ranks[y].sum() - n_pos * (n_pos + 1) / 2.0
+    return float(u / (n_pos * n_neg))
+
+
+def nees(err: Any, cov: Any) -> np.ndarray:
+    """(N,) ``e^T P^-1 e`` for errors (N, 3) and covariances (N, 3, 3); NaN where ``P`` is not
+    finite and positive definite."""
+    e = np.asarray(err, dtype=np.float64).reshape(-1, 3)
+    P = np.asarray(cov, dtype=np.float64).reshape(-1, 3, 3)
+    out = np.full(len(e), np.nan)
+    ok = np.isfinite(P).all(axis=(1, 2)) & np.isfinite(e).all(axis=1)
+    if not ok.any():
+        return out
+    Ps = 0.5 * (P[ok] + np.swapaxes(P[ok], 1, 2))
+    w, V = np.linalg.eigh(Ps)
+    pd = (w > 0).all(axis=1)
+    z = np.einsum("nji,nj->ni", V, e[ok])  # V^T e
+    val = np.where(pd, (z**2 / np.where(w > 0, w, 1.0)).sum(axis=1), np.nan)
+    out[np.flatnonzero(ok)] = val
+    return out
+
+
+def fit_cov_scale(err: Any, cov: Any, target: float = CHI2_3_MEDIAN) -> float | None:
+    """Scale ``s`` with median NEES of ``(err, s * cov)`` equal to ``target`` (None without a
+    finite NEES)."""
+    v = nees(err, cov)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return None
+    med = float(np.median(v))
+    return med / target if med > 0 else None
+
+
+def reliability_table(
+    sigma_pred_m: Any, pos_err_m: Any, edges_m: Sequence[float] = (0.0, 0.25, 0.5, 1.0, 2.0, 5.0)
+) -> list[dict[str, Any]]:
+    """Fixes binned by predicted position sigma ``sqrt(P_ee + P_nn)`` (m): per bin the count,
+    the mean predicted sigma, the RMS and the median of the measured position error (m). The
+    last bin is open (``edges_m[-1]`` .. inf)."""
+    sig = np.asarray(sigma_pred_m, dtype=np.float64).reshape(-1)
+    err = np.asarray(pos_err_m, dtype=np.float64).reshape(-1)
+    edges = [*(float(e) for e in edges_m), math.inf]
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+        m = (sig >= lo) & (sig < hi) & np.isfinite(err)
+        n = int(m.sum())
+        rows.append({
+            "sigma_from_m": lo,
+            "sigma_to_m": hi if math.isfinite(hi) else None,
+            "n": n,
+            "sigma_mean_m": float(sig[m].mean()) if n else None,
+            "error_rms_m": float(np.sqrt((err[m] ** 2).mean())) if n else None,
+            "error_median_m": float(np.median(err[m])) if n else None,
+        })  # fmt: skip
+    return rows
+
+
+def _col(records: Sequence[Mapping[str, Any]], name: str) -> np.ndarray:
+    return np.array([np.nan if r.get(name) is None else r[name] for r in records], np.float64)
+
+
+def record_errors(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) errors (east m, north m, yaw rad) and (N, 3, 3) covariances of per-frame records
+    (``east_m``, ``north_m``, ``yaw_deg``, ``cov_*`` columns)."""
+    e = np.stack([_col(records, "east_m"), _col(records, "north_m"),
+                  np.radians(_col(records, "yaw_deg"))], axis=1)  # fmt: skip
+    c = {k: _col(records, f"cov_{k}") for k in ("ee", "en", "ey", "nn", "ny", "yy")}
+    P = np.stack([
+        np.stack([c["ee"], c["en"], c["ey"]], -1),
+        np.stack([c["en"], c["nn"], c["ny"]], -1),
+        np.stack([c["ey"], c["ny"], c["yy"]], -1),
+    ], axis=1)  # fmt: skip
+    return e, P
+
+
+def confidence_report(
+    records: Sequence[Mapping[str, Any]], cov_scale: float = 1.0, min_quality: float = 0.0
+) -> dict[str, Any]:
+    """AUCs (quality, -cost, -predicted sigma) for "position error < 1 m", NEES of the kept
+    fixes (not failed, quality >= ``min_quality``) under ``cov_scale * P``, and the
+    reliability table."""
+    e, P = record_errors(records)
+    P = P * float(cov_scale)
+    pos = np.hypot(e[:, 0], e[:, 1])
+    good = pos < GOOD_FIX_M
+    quality = _col(records, "quality")
+    cost = _col(records, "cost")
+    failed = _col(records, "failed") != 0
+    sigma = np.sqrt(P[:, 0, 0] + P[:, 1, 1])
+    kept = ~failed & (np.nan_to_num(quality, nan=1.0) >= min_quality)
+    v = nees(e[kept], P[kept])
+    vf = v[np.isfinite(v)]
+    return {
+        "n": int(len(records)),
+        "n_kept": int(kept.sum()),
+        "good_fix_m": GOOD_FIX_M,
+        "good_pct": float(100.0 * good.mean()) if len(good) else None,
+        "auc": {
+            "quality": auc(quality, good),
+            "neg_cost": auc(-cost, good),
+            "neg_sigma": auc(-sigma, good),
+        },
+        "kept_good_pct": float(100.0 * good[kept].mean()) if kept.any() else None,
+        "nees": {
+            "median": float(np.median(vf)) if vf.size else None,
+            "mean": float(np.mean(vf)) if vf.size else None,
+            "within_chi2_95_pct": float(100.0 * (vf <= 7.8147).mean()) if vf.size else None,
+        },
+        "cov_scale": float(cov_scale),
+        "reliability": reliability_table(sigma[kept], pos[kept]),
+    }
+
+
+__all__ = [
+    "CHI2_3_MEDIAN",
+    "GOOD_FIX_M",
+    "auc",
+    "confidence_report",
+    "fit_cov_scale",
+    "nees",
+    "record_errors",
+    "reliability_table",
+]
