@@ -84,6 +84,13 @@ def _check_model(model: object, path: Path | None) -> None:
         raise ConfigError(f"{path}: {err}" if path is not None else str(err)) from err
 
 
+def _check_world(root: Path) -> None:
+    """Refuse a dataset root that a killed or failed ``synth`` left (it holds INCOMPLETE)."""
+    from sibcl_fg.outputs import refuse_incomplete
+
+    refuse_incomplete(root)
+
+
 def _version_callback(value: bool) -> None:
     if value:
         typer.echo(f"sibcl-fg {__version__}")
@@ -189,9 +196,15 @@ def synth(
     test_town: str = typer.Option(
         None, "--test-town", help="Style of a second town (seed + 1000) for test2_files.txt."
     ),
-    out: Path = typer.Option(Path("outputs/synth"), help="Output folder."),
+    out: Path = typer.Option(Path("outputs/synth"), help="Output folder (new or empty)."),
+    force: bool = typer.Option(
+        False, "--force", help="Write into a non-empty OUT (its files are overwritten)."
+    ),
 ) -> None:
     """Generate a synthetic world in the KITTI raw / KITTI-CVL / XYZ-tile layouts.
+
+    OUT holds the file INCOMPLETE until the world is completely written; the commands that
+    read a world refuse a folder holding it.
 
     Dates: each town gets the folder `2030_01_<DD>`, DD = 1 + (seed + 7 * style) % 28 (style
     0 downtown, 1 suburb, 2 rural). Re-running with the same arguments gives the same bytes.
@@ -212,6 +225,15 @@ def synth(
     ):
         if not ok:
             raise typer.BadParameter(f"must be {want}, got {value}", param_hint=hint)
+    if out.exists() and not out.is_dir():
+        raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise typer.BadParameter(
+                f"{out} is not empty; choose a new folder, or --force to write into it",
+                param_hint="--out",
+            )
+        log.warning("--force: writing into the non-empty folder %s", out)
     bar = tqdm(total=0, unit="frame", desc="synth", disable=None)
 
     def on_total(n: int) -> None:
@@ -270,6 +292,7 @@ def train(
             raise typer.BadParameter("--config is required (except with --resume of a run)")
     cfg = load_train_config(config, list(overrides or []))
     _check_model(cfg.model, config)
+    _check_world(Path(cfg.data.root))
     summary = run_train(cfg, out, resume=resume, force=force)
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(
@@ -315,6 +338,7 @@ def evaluate(
     given = parse_overrides(list(overrides or []))
     check_nested_range(given, "max_frames", ge=1, none_ok=True)
     _check_model(given.get("model") or {}, None)
+    _check_world(data)
     out, base = _out_dir(out, "evaluate")
     run_evaluate(
         data,
@@ -364,6 +388,7 @@ def smooth(
         mode=mode,
         checkpoint=str(checkpoint) if checkpoint else None,
     )
+    _check_world(Path(cfg.root))
     out, base = _out_dir(out, "smooth")
     summary = run_smooth(cfg, out)
     _update_latest(base, out)

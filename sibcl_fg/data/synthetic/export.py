@@ -595,6 +595,10 @@ def synthesize(
     """Generate and export a world: the main town (train / val / test1) and optionally a test
     town of ``test_style`` with seed ``seed + 1000`` (test2). ``frames`` per drive. Returns the
     ``world.json`` document. ``on_total(n)`` is told the number of frames before the first one.
+
+    ``out_root`` holds the marker file ``INCOMPLETE`` (:mod:`sibcl_fg.outputs`) from the start
+    until the last file is written, so a killed or failed run leaves a folder that readers
+    refuse.
     """
     from dataclasses import replace
 
@@ -604,8 +608,10 @@ def synthesize(
     from sibcl_fg.data.synthetic.scene import SceneCaster
     from sibcl_fg.data.synthetic.town import generate_town
     from sibcl_fg.data.synthetic.world import TownConfig
+    from sibcl_fg.outputs import mark_complete, mark_incomplete
 
     out_root = Path(out_root)
+    mark_incomplete(out_root, "sibcl-fg synth")
     opts = options or ExportOptions()
     if opts.lidar is None:
         opts = replace(opts, lidar=LidarConfig())
@@ -660,4 +666,6 @@ def synthesize(
         "satellite": [config_dict(b[6]) for b in built],
         "sensors": {"calib": calib_dict(calib), "export": config_dict(opts)},
     }
-    return write_world(out_root, exports, config, int(seed))
+    doc = write_world(out_root, exports, config, int(seed))
+    mark_complete(out_root)
+    return doc
