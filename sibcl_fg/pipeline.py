@@ -411,7 +411,11 @@ def smooth(
     date = cfg.drive.split("_drive_")[0]
     drive_no = cfg.drive.split("_drive_")[1][:4]
     raw = root / "raw_data" if (root / "raw_data").is_dir() else root
-    seq = KittiSequence(raw, date, drive_no, start=cfg.start, stop=cfg.stop, step=cfg.step)
+    # the model's modes decode each image on loading: a corrupt one skips its frame (bridged
+    # like a corrupt scan) instead of failing the drive when the fix needs it
+    verify = "header" if cfg.mode == "odometry" else "decode"
+    seq = KittiSequence(raw, date, drive_no, start=cfg.start, stop=cfg.stop, step=cfg.step,
+                        verify_images=verify)  # fmt: skip
     if len(seq) < 2:
         raise DataError(
             f"{seq.drive.path}: {len(seq)} frame(s) selected; the sequential localizer needs >= 2"
