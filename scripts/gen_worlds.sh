@@ -1,7 +1,8 @@
 #!/bin/bash
 # Generate the synthetic worlds of training, validation and held-out evaluation.
-#   scripts/gen_worlds.sh train   # 12 towns (4 per style), seeds 101-112, 2 drives x 150 frames
-#                                 # (seeds chosen so that no two share a date folder: merged)
+#   scripts/gen_worlds.sh train   # 12 towns (4 per style), seeds 101-113, 2 drives x 150 frames
+#                                 # (TRAIN_FRAMES=60: fewer; seeds chosen so that no two towns of
+#                                 # train + val share a date folder: they are merged)
 #   scripts/gen_worlds.sh val     # 3 validation towns, seeds 201-203, 1 drive x 120 frames
 #   scripts/gen_worlds.sh test    # 9 held-out towns (3 per style), seeds 401-409, 1 drive x 120
 # Models and settings are chosen on `val` only; `test` is reported, never tuned on. The demo
@@ -10,9 +11,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 case "${1:-}" in
-  train) specs="downtown:101 suburb:105 rural:109 downtown:102 suburb:106 rural:110
+  train) specs="downtown:101 suburb:105 rural:109 downtown:102 suburb:106 rural:113
                 downtown:103 suburb:107 rural:111 downtown:104 suburb:108 rural:112"
-         args="--drives 2 --frames 150" ;;
+         args="--drives 2 --frames ${TRAIN_FRAMES:-150}" ;;
   val) specs="suburb:201 downtown:202 rural:203"; args="--drives 1 --frames 120" ;;
   test) specs="suburb:401 downtown:402 rural:403 suburb:404 downtown:405 rural:406
                suburb:407 downtown:408 rural:409"; args="--drives 1 --frames 120" ;;

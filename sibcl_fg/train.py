@@ -97,6 +97,7 @@ class TrainConfig:
     checkpoint_every: int = 200  # steps between last.pt writes (and at the end)
     device: str = "auto"  # auto | cpu | cuda
     find_unused_parameters: bool = True  # DDP: tolerate parameters without gradient
+    init_weights: str | None = None  # a checkpoint whose weights a new run starts from
 
     def __post_init__(self) -> None:
         # a run that cannot take a single step would write an untrained last.pt
@@ -269,6 +270,11 @@ def _train(
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
                                  weight_decay=cfg.optim.weight_decay)  # fmt: skip
+    if cfg.init_weights and not resume:  # fine-tune: the weights only, a fresh optimizer
+        src = Path(cfg.init_weights)
+        load_state_checked(model, load_checkpoint(src, map_location="cpu"), None, source=src)
+        if ctx.is_main:
+            log.info("initial weights from %s", src)
     step = epoch = batch_in_epoch = 0
     best_val: float | None = None
     last_path, best_path, log_path = out / "last.pt", out / "best.pt", out / "log.jsonl"
