@@ -18,7 +18,7 @@ model:
     window_yaw_deg: 30.0    # deg
     yaw_step_deg: 2.5       # deg
     upsample: 2             # lattice step = 16 px * gamma / 2 = 1.57 m
-    n_points: 512           # points scored in training (1024 at test time is the default)
+    n_points: 512           # points scored (the default)
     top_k: 3
     refine_top_k: 1
   search_weight: 1.0

@@ -175,8 +175,8 @@ def test_frame_errors_are_camera_axes(world_root):
     batch = collate_samples([ds[0], ds[1]])
     gt = batch.pose_gt.data.double()
     zero = frame_errors(batch, gt)
-    for v in zero.values():
-        np.testing.assert_allclose(v, 0.0, atol=1e-5)
+    for k in ("lateral", "longitudinal", "yaw_deg", "east", "north"):
+        np.testing.assert_allclose(zero[k], 0.0, atol=1e-5)
     h = heading_of(batch.T_cam2enu().R, 2).double()  # true camera heading
     right = torch.stack([torch.sin(h), -torch.cos(h), torch.zeros_like(h)], -1)
     fwd = torch.stack([torch.cos(h), torch.sin(h), torch.zeros_like(h)], -1)
@@ -184,6 +184,10 @@ def test_frame_errors_are_camera_axes(world_root):
     np.testing.assert_allclose(e["lateral"], 1.5, atol=1e-4)
     np.testing.assert_allclose(e["longitudinal"], -0.5, atol=1e-4)
     np.testing.assert_allclose(e["yaw_deg"], 0.0, atol=1e-6)
+    # the same offset in the map frame (east, north)
+    d_en = (1.5 * right - 0.5 * fwd)[:, :2].numpy()
+    np.testing.assert_allclose(np.stack([e["east"], e["north"]], -1), d_en, atol=1e-4)
+    np.testing.assert_allclose(e["heading_deg"], np.degrees(h.numpy()), atol=1e-4)
     turn = gt + torch.tensor([0.0, 0.0, math.radians(359.0)], dtype=gt.dtype)
     np.testing.assert_allclose(frame_errors(batch, turn)["yaw_deg"], -1.0, atol=1e-4)
 
@@ -251,7 +255,7 @@ def test_sharded_evaluation_equals_single_process(world_root, tmp_path):
     assert [r["frame_id"] for r in r1] == [r["frame_id"] for r in r2]
     for x, y in zip(r1, r2, strict=True):
         for k in CSV_COLUMNS:
-            if k not in ("gafe_ms", "lm_ms"):
+            if k not in ("gafe_ms", "lm_ms", "search_ms"):
                 assert _close(x[k], y[k]), (k, x[k], y[k])
 
 

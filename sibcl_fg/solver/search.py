@@ -51,7 +51,7 @@ class SearchConfig:
     window_yaw_deg: float = 30.0  # deg, half range of the yaw bins around the prior
     yaw_step_deg: float = 2.5  # deg, spacing of the yaw bins
     upsample: int = 2  # lattice nodes per coarse cell (step = stride * gamma / upsample m)
-    n_points: int = 1024  # points scored (the first valid ones of the sample's random draw)
+    n_points: int = 512  # points scored (the first valid ones of the sample's random draw)
     top_k: int = 3  # hypotheses returned (local maxima, best first)
     refine_top_k: int = 1  # hypotheses the LM refines (the lowest final cost wins)
     min_points: int = 10  # fewer usable points -> failed
