@@ -40,9 +40,12 @@ data:
   val_split: val
   layout: patches
   sample:
-    image_size: [624, 192]  # px
-    n_points: 2000
-    sat_size_px: 384        # px (~75 m)
+    # the cheap size of training: 4x the samples per CPU-hour of 624 x 192 / 384 px / 2000
+    # points (scripts/bench_train.py); the network is fully convolutional, and evaluation
+    # runs at the paper's 512 px crop and 5000 points
+    image_size: [416, 128]  # px
+    n_points: 1000
+    sat_size_px: 256        # px (~50 m)
     min_depth_m: 0.5        # m
     max_depth_m: 120.0      # m
     crop_jitter_m: 10.0     # m, training split only; validation: val_crop_jitter_m
@@ -68,7 +71,7 @@ max_time_s: 1800.0          # s per stretch; scripts/campaign.sh resumes
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 150              # steps
+val_every: 150              # steps (scripts/campaign.sh: 100)
 val_max_frames: 120
 val_batch_size: 1
 best_metric: position_median_m

@@ -4,9 +4,10 @@
         [--steps 3] [--threads 2] [--out FILE]
 
 For each configuration (``bundled``: the training config of the bundled model,
-``sibcl_fg/assets/sibcl_default.yaml``; ``campaign``: ``configs/campaign.yaml``;
-``campaign_small``: the campaign at 416 x 128 px images, 256 px crops and 1000 points, the
-cheap size of a mixed-size schedule; or a path to a YAML training config) the script builds
+``sibcl_fg/assets/sibcl_default.yaml``: 624 x 192 px images, 384 px crops, 2000 points, LM on
+3 levels; ``campaign``: ``configs/campaign.yaml``: search + LM on 2 levels at 416 x 128 px,
+256 px crops, 1000 points; ``campaign_full_size``: the campaign at the bundled sizes; or a path
+to a YAML training config) the script builds
 the model and ``--steps`` batches of the config's batch size from ROOT's split (training-time
 sampling: crop jitter and augmentation as configured), runs one warm-up step, then times
 forward (GaFE, search, LM), loss and backward + Adam step, in wall clock and in process CPU
@@ -32,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = {
     "bundled": (ROOT / "sibcl_fg" / "assets" / "sibcl_default.yaml", []),
     "campaign": (ROOT / "configs" / "campaign.yaml", []),
-    "campaign_small": (
+    "campaign_full_size": (
         ROOT / "configs" / "campaign.yaml",
-        ["data.sample.image_size=[416,128]", "data.sample.sat_size_px=256",
-         "data.sample.n_points=1000"],
+        ["data.sample.image_size=[624,192]", "data.sample.sat_size_px=384",
+         "data.sample.n_points=2000"],
     ),
 }  # fmt: skip
 
@@ -97,7 +98,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--split", default="train")
-    ap.add_argument("--configs", default="bundled,campaign,campaign_small")
+    ap.add_argument("--configs", default="bundled,campaign,campaign_full_size")
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path)

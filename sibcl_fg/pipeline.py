@@ -361,6 +361,7 @@ class _FrameState:
     fix: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     fix_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
     fix_failed: bool = True
+    fix_quality: float = float("nan")  # the model's quality score of the fix, [0, 1]
     status: str = "no_fix"
     mahalanobis2: float = float("nan")
     est: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
@@ -518,7 +519,7 @@ def smooth(
                 smoother = OnlineSmoother(cfg.fusion, st.prior, prior_cov0)
             fix = st.fix if np.all(np.isfinite(st.fix)) else None
             cov = st.fix_cov if fix is not None else None
-            dec = smoother.correct(fix, cov, failed=st.fix_failed)
+            dec = smoother.correct(fix, cov, failed=st.fix_failed, quality=st.fix_quality)
             if st.status not in ("outage", "no_coverage", "failed") or dec.used:
                 st.status = dec.reason
             st.mahalanobis2 = dec.mahalanobis2
@@ -731,6 +732,7 @@ def _refine(
     failed = bool(pred["failed"][0])
     cov = pred["covariance"][0].detach().cpu().double().numpy()
     st.fix_failed = failed
+    st.fix_quality = float(pred["quality"][0]) if pred.get("quality") is not None else 1.0
     if failed or not np.all(np.isfinite(pose_crop)):
         st.status = "failed"
         return

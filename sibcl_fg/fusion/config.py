@@ -38,10 +38,14 @@ class FixConfig:
     # bypass the gate with a plain Gaussian (not robust) noise model until one passes the gate
     # again (a re-localization; 0 = never)
     gate_reset_after: int = 30
+    # fixes whose quality score (the search's probability mass around its peak, in [0, 1])
+    # is lower are rejected before the gate (0 = all kept)
+    min_quality: float = 0.0
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
 
+        check_range("min_quality", self.min_quality, ge=0, le=1)
         check_range("cov_scale", self.cov_scale, gt=0)
         check_range("min_sigma_m", self.min_sigma_m, gt=0)
         check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)

@@ -36,7 +36,7 @@ from .se2 import adjoint, compose, dead_reckon, inverse, scale_twist, wrap_rad
 
 log = logging.getLogger(__name__)
 
-FIX_REASONS = ("used", "failed", "no_fix", "cov_too_large", "gate", "non_finite")
+FIX_REASONS = ("used", "failed", "no_fix", "low_quality", "cov_too_large", "gate", "non_finite")
 ROBUST_KERNELS = ("cauchy", "huber", "none")
 
 
@@ -241,7 +241,11 @@ class OnlineSmoother:
         return T_pred.copy(), self._pred_cov_world.copy()
 
     def _decide(
-        self, fix_pose: np.ndarray | None, fix_cov_world: np.ndarray | None, failed: bool
+        self,
+        fix_pose: np.ndarray | None,
+        fix_cov_world: np.ndarray | None,
+        failed: bool,
+        quality: float = 1.0,
     ) -> tuple[FixDecision, np.ndarray | None, np.ndarray | None]:
         """The gate: (decision, pose, floored world covariance) in the documented order."""
         fcfg = self.cfg.fix
@@ -249,6 +253,8 @@ class OnlineSmoother:
             return FixDecision(False, "no_fix", math.nan), None, None
         if failed:
             return FixDecision(False, "failed", math.nan), None, None
+        if fcfg.min_quality > 0 and not quality >= fcfg.min_quality:  # NaN: low too
+            return FixDecision(False, "low_quality", math.nan), None, None
         T_fix = _array("fix_pose", fix_pose, (3,))
         if fix_cov_world is None:
             return FixDecision(False, "non_finite", math.nan), None, None
@@ -285,17 +291,20 @@ class OnlineSmoother:
         fix_pose: np.ndarray | None,
         fix_cov_world: np.ndarray | None,
         failed: bool = False,
+        quality: float = 1.0,
     ) -> FixDecision:
         """Gate the fix of the newest node, add it if accepted, run one iSAM2 update.
 
-        Order of the checks: ``no_fix`` (``fix_pose`` None), ``failed``, ``non_finite``,
+        Order of the checks: ``no_fix`` (``fix_pose`` None), ``failed``, ``low_quality``
+        (``quality`` below ``fix.min_quality``), ``non_finite``,
         ``cov_too_large`` (after :func:`fix_covariance`), ``gate`` (Mahalanobis^2 of fix -
         prediction under C_pred + C_fix above ``gate_chi2``, unless the predicted position sigma
         exceeds ``gate_max_sigma_m``). Call once after every :meth:`predict`.
         """
         if not self._pending:
             raise RuntimeError("correct() called without a predict() before it")
-        decision, T_fix, C_fix = self._decide(fix_pose, fix_cov_world, bool(failed))
+        decision, T_fix, C_fix = self._decide(fix_pose, fix_cov_world, bool(failed),
+                                              float(quality))  # fmt: skip
         if decision.used:
             # linearise the new node at the Gaussian (Kalman) fusion of prediction and fix: at
             # a vague prediction the fix residual would be many sigmas and the robust kernel

@@ -272,3 +272,18 @@ def test_lost_estimate_relocalizes_after_a_run_of_gated_fixes():
         cfg, start, np.diag([0.04, 0.04, 1e-4]), d.odom, d.dt_s, d.fix, d.cov, failed
     )
     assert all(x.reason == "gate" for x in dec0) and position_errors_m(est0, d.T_gt).min() > 10.0
+
+
+def test_low_quality_fixes_are_rejected_before_the_gate():
+    cfg = FusionConfig()
+    cfg.fix.min_quality = 0.5
+    sm = OnlineSmoother(cfg, np.zeros(3), np.diag([1.0, 1.0, 0.01]))
+    cov = np.diag([0.1, 0.1, 0.001])
+    assert sm.correct(np.zeros(3), cov, quality=0.2).reason == "low_quality"
+    sm.predict(np.array([1.0, 0.0, 0.0]), DT_S)
+    assert sm.correct(np.array([1.0, 0.0, 0.0]), cov, quality=0.9).used
+    sm.predict(np.array([1.0, 0.0, 0.0]), DT_S)
+    assert sm.correct(np.array([2.0, 0.0, 0.0]), cov, quality=float("nan")).reason == "low_quality"
+    # without a threshold the score is not read (NaN = no score)
+    sm2 = OnlineSmoother(FusionConfig(), np.zeros(3), np.diag([1.0, 1.0, 0.01]))
+    assert sm2.correct(np.zeros(3), cov, quality=float("nan")).used
