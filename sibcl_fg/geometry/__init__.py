@@ -1,5 +1,5 @@
 """Geometry core: batched SE(3) poses, the 3-DoF map pose, pinhole cameras, the satellite
-projection and geodesy. Torch + numpy, no file I/O."""
+projection (all :class:`TensorWrapper` subclasses) and geodesy. Torch + numpy, no file I/O."""
 
 from sibcl_fg.geometry.camera import Camera
 from sibcl_fg.geometry.geodesy import (
@@ -13,6 +13,7 @@ from sibcl_fg.geometry.geodesy import (
 from sibcl_fg.geometry.map_pose import MapPose, heading_of, lateral_longitudinal, pose_errors
 from sibcl_fg.geometry.pose import Pose, wrap_angle
 from sibcl_fg.geometry.satellite import J_uv_pose, SatelliteProjection, body_to_sat_uv
+from sibcl_fg.geometry.wrapper import TensorWrapper
 
 __all__ = [
     "Camera",
@@ -21,6 +22,7 @@ __all__ = [
     "MapPose",
     "Pose",
     "SatelliteProjection",
+    "TensorWrapper",
     "body_to_sat_uv",
     "heading_of",
     "lateral_longitudinal",

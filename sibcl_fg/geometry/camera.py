@@ -9,25 +9,17 @@ image area is [-0.5, w - 0.5] x [-0.5, h - 0.5].
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
-
-import numpy as np
 import torch
 
-from .pose import ArrayLike, _as_float_tensor
+from .pose import ArrayLike
+from .wrapper import TensorWrapper, _as_float_tensor
 
 
-class Camera:
+class Camera(TensorWrapper):
     """Batched pinhole intrinsics (width, height, fx, fy, cx, cy)."""
 
+    param_dim = 6
     eps = 1e-3  # minimum depth (m) of a valid point; smaller depths are clamped to it
-
-    def __init__(self, data: ArrayLike):
-        data = _as_float_tensor(data)
-        if data.shape[-1:] != (6,):
-            raise ValueError(f"Camera data must have shape (..., 6), got {tuple(data.shape)}")
-        self.data = data
 
     # ---- constructors ----------------------------------------------------------------------
     @classmethod
@@ -39,12 +31,6 @@ class Camera:
         params = [w, h, K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]]
         batch = torch.broadcast_shapes(*(p.shape for p in params))
         return cls(torch.stack([p.expand(batch) for p in params], -1))
-
-    @staticmethod
-    def stack(cameras: Sequence[Camera], dim: int = 0) -> Camera:
-        if dim < 0:
-            dim -= 1  # skip the trailing parameter dimension
-        return Camera(torch.stack([c.data for c in cameras], dim))
 
     # ---- accessors -------------------------------------------------------------------------
     @property
@@ -70,41 +56,9 @@ class Camera:
         rows = [[fx, z, cx], [z, fy, cy], [z, z, o]]
         return torch.stack([torch.stack(r, -1) for r in rows], -2)
 
-    @property
-    def shape(self) -> torch.Size:
-        return self.data.shape[:-1]
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.data.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.data.device
-
-    def __len__(self) -> int:
-        if not self.shape:
-            raise TypeError("len() of an unbatched Camera")
-        return self.shape[0]
-
-    def __getitem__(self, index: Any) -> Camera:
-        if not self.shape:
-            raise IndexError("cannot index an unbatched Camera")
-        index = index if isinstance(index, tuple) else (index,)
-        return Camera(self.data[(*index, slice(None))])
-
-    def __repr__(self) -> str:
-        if not self.shape:
-            w, h, fx, fy, cx, cy = self.data.tolist()
-            return f"Camera({w:g}x{h:g}, f=({fx:.3f}, {fy:.3f}), c=({cx:.3f}, {cy:.3f}))"
-        return f"Camera(shape={tuple(self.shape)}, dtype={self.dtype}, device={self.device})"
-
-    def to(self, *args: Any, **kwargs: Any) -> Camera:
-        return Camera(self.data.to(*args, **kwargs))
-
-    def numpy(self) -> np.ndarray:
-        """(..., 6) array of (width, height, fx, fy, cx, cy)."""
-        return self.data.detach().cpu().numpy()
+    def _repr_unbatched(self) -> str:
+        w, h, fx, fy, cx, cy = self.data.tolist()
+        return f"Camera({w:g}x{h:g}, f=({fx:.3f}, {fy:.3f}), c=({cx:.3f}, {cy:.3f}))"
 
     # ---- image-size changes ----------------------------------------------------------------
     def scale(self, s: ArrayLike) -> Camera:

@@ -22,17 +22,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from .pose import ArrayLike, Pose, _as_float_tensor, _atan2, _common, euler_zyx_to_R, wrap_angle
+from .pose import ArrayLike, Pose, _atan2, _common, euler_zyx_to_R, wrap_angle
+from .wrapper import TensorWrapper
 
 
-class MapPose:
+class MapPose(TensorWrapper):
     """Batched planar pose (east, north, yaw) of the vehicle in the ENU map frame."""
 
-    def __init__(self, data: ArrayLike):
-        data = _as_float_tensor(data)
-        if data.shape[-1:] != (3,):
-            raise ValueError(f"MapPose data must have shape (..., 3), got {tuple(data.shape)}")
-        self.data = data
+    param_dim = 3
 
     # ---- constructors ----------------------------------------------------------------------
     @classmethod
@@ -67,12 +64,6 @@ class MapPose:
         dtype = dtype or torch.get_default_dtype()
         return cls(torch.zeros((*batch_shape, 3), dtype=dtype, device=device))
 
-    @staticmethod
-    def stack(poses: Sequence[MapPose], dim: int = 0) -> MapPose:
-        if dim < 0:
-            dim -= 1  # skip the trailing parameter dimension
-        return MapPose(torch.stack([p.data for p in poses], dim))
-
     # ---- accessors -------------------------------------------------------------------------
     @property
     def xy(self) -> torch.Tensor:
@@ -84,44 +75,9 @@ class MapPose:
         """Heading in rad (...), 0 = east, CCW positive."""
         return self.data[..., 2]
 
-    @property
-    def shape(self) -> torch.Size:
-        return self.data.shape[:-1]
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.data.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.data.device
-
-    def __len__(self) -> int:
-        if not self.shape:
-            raise TypeError("len() of an unbatched MapPose")
-        return self.shape[0]
-
-    def __getitem__(self, index: Any) -> MapPose:
-        if not self.shape:
-            raise IndexError("cannot index an unbatched MapPose")
-        index = index if isinstance(index, tuple) else (index,)
-        return MapPose(self.data[(*index, slice(None))])
-
-    def __repr__(self) -> str:
-        if not self.shape:
-            e, n, y = self.data.tolist()
-            return f"MapPose(east={e:.3f}, north={n:.3f}, yaw={math.degrees(y):.3f} deg)"
-        return f"MapPose(shape={tuple(self.shape)}, dtype={self.dtype}, device={self.device})"
-
-    def to(self, *args: Any, **kwargs: Any) -> MapPose:
-        return MapPose(self.data.to(*args, **kwargs))
-
-    def detach(self) -> MapPose:
-        return MapPose(self.data.detach())
-
-    def numpy(self) -> np.ndarray:
-        """(..., 3) array of (east, north, yaw)."""
-        return self.data.detach().cpu().numpy()
+    def _repr_unbatched(self) -> str:
+        e, n, y = self.data.tolist()
+        return f"MapPose(east={e:.3f}, north={n:.3f}, yaw={math.degrees(y):.3f} deg)"
 
     # ---- SE(2) group operations (gtsam.Pose2 semantics) ------------------------------------
     def _cs(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,22 +18,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from .wrapper import TensorWrapper, _as_float_tensor
+
 ArrayLike = torch.Tensor | np.ndarray | float | Sequence[Any]
 
 
 # --------------------------------------------------------------------------------------------
 # Backend helpers (torch or numpy).
 # --------------------------------------------------------------------------------------------
-def _as_float_tensor(
-    x: Any, dtype: torch.dtype | None = None, device: torch.device | str | None = None
-) -> torch.Tensor:
-    """``torch.as_tensor`` that never yields an integer tensor (ints become the default dtype)."""
-    t = torch.as_tensor(x, dtype=dtype, device=device)
-    if not (t.is_floating_point() or t.is_complex()):
-        t = t.to(torch.get_default_dtype())
-    return t
-
-
 def _as_float_array(x: Any) -> np.ndarray:
     a = np.asarray(x)
     if not np.issubdtype(a.dtype, np.floating):
@@ -187,14 +179,10 @@ def rotation_angle(R: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------
 # SE(3) pose.
 # --------------------------------------------------------------------------------------------
-class Pose:
+class Pose(TensorWrapper):
     """Batched rigid transform ``T_a2b``: ``p_b = R p_a + t``; ``data`` is (..., 12)."""
 
-    def __init__(self, data: ArrayLike):
-        data = _as_float_tensor(data)
-        if data.shape[-1:] != (12,):
-            raise ValueError(f"Pose data must have shape (..., 12), got {tuple(data.shape)}")
-        self.data = data
+    param_dim = 12
 
     # ---- constructors ----------------------------------------------------------------------
     @classmethod
@@ -237,13 +225,6 @@ class Pose:
         unit = torch.tensor([1, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0], dtype=dtype, device=device)
         return cls(unit.expand(*batch_shape, 12).clone())
 
-    @staticmethod
-    def stack(poses: Sequence[Pose], dim: int = 0) -> Pose:
-        """Stack poses of equal batch shape along a new batch dimension."""
-        if dim < 0:
-            dim -= 1  # skip the trailing parameter dimension
-        return Pose(torch.stack([p.data for p in poses], dim))
-
     # ---- accessors -------------------------------------------------------------------------
     @property
     def R(self) -> torch.Tensor:
@@ -255,46 +236,12 @@ class Pose:
         """Translations (..., 3)."""
         return self.data[..., 9:]
 
-    @property
-    def shape(self) -> torch.Size:
-        """Batch shape."""
-        return self.data.shape[:-1]
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.data.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.data.device
-
-    def __len__(self) -> int:
-        if not self.shape:
-            raise TypeError("len() of an unbatched Pose")
-        return self.shape[0]
-
-    def __getitem__(self, index: Any) -> Pose:
-        if not self.shape:
-            raise IndexError("cannot index an unbatched Pose")
-        index = index if isinstance(index, tuple) else (index,)
-        # The trailing slice keeps the parameter dimension even when the index holds an Ellipsis.
-        return Pose(self.data[(*index, slice(None))])
-
-    def __repr__(self) -> str:
-        if not self.shape:
-            angle, dist = self.magnitude()
-            return (
-                f"Pose(t={self.t.tolist()}, angle={math.degrees(float(angle)):.4f} deg, "
-                f"dtype={self.dtype})"
-            )
-        return f"Pose(shape={tuple(self.shape)}, dtype={self.dtype}, device={self.device})"
-
-    def to(self, *args: Any, **kwargs: Any) -> Pose:
-        """Same as ``torch.Tensor.to`` (dtype and/or device)."""
-        return Pose(self.data.to(*args, **kwargs))
-
-    def detach(self) -> Pose:
-        return Pose(self.data.detach())
+    def _repr_unbatched(self) -> str:
+        angle, _ = self.magnitude()
+        return (
+            f"Pose(t={self.t.tolist()}, angle={math.degrees(float(angle)):.4f} deg, "
+            f"dtype={self.dtype})"
+        )
 
     # ---- group operations ------------------------------------------------------------------
     def inv(self) -> Pose:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from .geodesy import meters_per_pixel
+from .wrapper import TensorWrapper
 
 Array: TypeAlias = np.ndarray | torch.Tensor
 
@@ -91,7 +92,7 @@ def yaw_to_sat(yaw_enu: Array | float) -> Array | float:
 yaw_from_sat = yaw_to_sat  # the sign flip is an involution
 
 
-class SatelliteProjection:
+class SatelliteProjection(TensorWrapper):
     """Batched orthographic satellite projection (paper eq. 1), like a camera wrapper.
 
     ``data`` is a tensor ``(..., 5)``: ``(width, height, gamma, c_u, c_v)`` with the patch size
@@ -99,13 +100,7 @@ class SatelliteProjection:
     Leading dims are the batch; points passed to the methods are ``(..., N, k)``.
     """
 
-    def __init__(self, data: Array) -> None:
-        data = torch.as_tensor(data)
-        if not data.is_floating_point():
-            data = data.to(torch.get_default_dtype())
-        if data.shape[-1] != 5:
-            raise ValueError(f"data must be (..., 5), got {tuple(data.shape)}")
-        self._data = data
+    param_dim = 5
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -148,63 +143,25 @@ class SatelliteProjection:
         gamma = meters_per_pixel(lat_deg, zoom, scale)
         return cls.from_gamma(gamma, size_px)
 
-    # ----------------------------------------------------------------- tensor-wrapper basics
-    @property
-    def data(self) -> torch.Tensor:
-        return self._data
-
-    @property
-    def shape(self) -> torch.Size:
-        """Batch shape."""
-        return self._data.shape[:-1]
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self._data.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self._data.device
-
+    # ----------------------------------------------------------------- accessors
     @property
     def size(self) -> torch.Tensor:
         """``(..., 2)`` width, height in pixels."""
-        return self._data[..., 0:2]
+        return self.data[..., 0:2]
 
     @property
     def gamma(self) -> torch.Tensor:
         """``(...)`` metres per pixel."""
-        return self._data[..., 2]
+        return self.data[..., 2]
 
     @property
     def c(self) -> torch.Tensor:
         """``(..., 2)`` pixel of the metric origin."""
-        return self._data[..., 3:5]
-
-    def to(self, *args: Any, **kwargs: Any) -> SatelliteProjection:
-        return self.__class__(self._data.to(*args, **kwargs))
-
-    def float(self) -> SatelliteProjection:
-        return self.to(torch.float32)
-
-    def double(self) -> SatelliteProjection:
-        return self.to(torch.float64)
-
-    def __getitem__(self, index: Any) -> SatelliteProjection:
-        # Index the batch dims only, never the parameter dim.
-        if not isinstance(index, tuple):
-            index = (index,)
-        return self.__class__(self._data[(*index, slice(None))])
-
-    def __len__(self) -> int:
-        return self._data.shape[0]
-
-    def __repr__(self) -> str:
-        return f"SatelliteProjection(shape={tuple(self.shape)}, dtype={self.dtype})"
+        return self.data[..., 3:5]
 
     # ----------------------------------------------------------------- geometry
     def _prep(self, *xs: Any) -> tuple[list[torch.Tensor], bool]:
-        ts, was_numpy = _as_tensors(self._data, *xs)
+        ts, was_numpy = _as_tensors(self.data, *xs)
         return ts, was_numpy
 
     def project(self, xy_sat: Array) -> Array:
@@ -241,7 +198,7 @@ class SatelliteProjection:
         self, left_top: Array | Sequence[float], size: Array | Sequence[float]
     ) -> SatelliteProjection:
         """The projection of the crop ``[left_top, left_top + size)`` of the patch (pixels)."""
-        (d, lt, sz), _ = _as_tensors(self._data, left_top, size)
+        (d, lt, sz), _ = _as_tensors(self.data, left_top, size)
         lt, sz = lt.expand(*d.shape[:-1], 2), sz.expand(*d.shape[:-1], 2)
         return self.__class__(torch.cat([sz, d[..., 2:3], d[..., 3:5] - lt], dim=-1))
 
@@ -251,7 +208,7 @@ class SatelliteProjection:
         With pixel centres at integers, a resize maps ``u -> (u + 0.5) s - 0.5``; the size grows
         by ``s`` and the metres per pixel shrink by ``s``.
         """
-        (d, s), _ = _as_tensors(self._data, factor)
+        (d, s), _ = _as_tensors(self.data, factor)
         s = s[..., None]
         size = d[..., 0:2] * s
         c = (d[..., 3:5] + 0.5) * s - 0.5
