@@ -98,6 +98,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     find_unused_parameters: bool = True  # DDP: tolerate parameters without gradient
     init_weights: str | None = None  # a checkpoint whose weights a new run starts from
+    amp: Literal["off", "bf16"] = "off"  # bf16 autocast of the feature network (GPU); solver fp32
 
     def __post_init__(self) -> None:
         # a run that cannot take a single step would write an untrained last.pt
@@ -134,12 +135,19 @@ class LossModule(torch.nn.Module):
     """``forward(batch) -> model.loss(batch, model(batch))``: forward and loss in one call, so
     DistributedDataParallel sees every parameter the loss uses."""
 
-    def __init__(self, model: torch.nn.Module) -> None:
+    def __init__(self, model: torch.nn.Module, amp: str = "off") -> None:
         super().__init__()
         self.model = model
+        self.amp = amp
 
     def forward(self, batch: Any) -> dict[str, torch.Tensor]:
-        pred = self.model(batch)
+        if self.amp == "bf16":
+            device_type = batch.image.device.type
+            # the model runs its search, solver and loss in fp32 inside (autocast off there)
+            with torch.autocast(device_type=device_type, dtype=torch.bfloat16):
+                pred = self.model(batch)
+        else:
+            pred = self.model(batch)
         return self.model.loss(batch, pred)
 
 
@@ -314,7 +322,7 @@ def _train(
         save_config(cfg, out)
     ctx.barrier()
 
-    net: torch.nn.Module = LossModule(model)
+    net: torch.nn.Module = LossModule(model, cfg.amp)
     if ctx.distributed:
         net = DistributedDataParallel(
             net,

@@ -210,6 +210,22 @@ class SIBCLModel(nn.Module):
         grd_levels = self.gafe(image)
         if sat_levels is None:
             sat_levels = (self.gafe_sat or self.gafe)(sat)
+        if torch.is_autocast_enabled(image.device.type):  # bf16 features -> fp32 solver
+            grd_levels = [(f.float(), a.float()) for f, a in grd_levels]
+            sat_levels = [(f.float(), a.float()) for f, a in sat_levels]
+            with torch.autocast(device_type=image.device.type, enabled=False):
+                return self._match(batch, grd_levels, sat_levels, sat, t0)
+        return self._match(batch, grd_levels, sat_levels, sat, t0)
+
+    def _match(
+        self,
+        batch: Sample,
+        grd_levels: list[tuple[torch.Tensor, torch.Tensor]],
+        sat_levels: list[tuple[torch.Tensor, torch.Tensor]],
+        sat: torch.Tensor,
+        t0: float,
+    ) -> dict[str, Any]:
+        """Points, ground features at their projections, search and LM (see ``forward``)."""
         _sync(sat_levels[-1][0])
         t1 = time.perf_counter()
 

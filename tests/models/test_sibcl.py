@@ -292,3 +292,25 @@ def test_old_checkpoints_without_the_search_temperature_still_load(tmp_path: Pat
     other = SIBCLModel(ModelConfig(**SEARCH))
     load_state_checked(other, {"model": state, "model_config": {}})
     assert torch.equal(other.search_log_tau, model.search_log_tau)
+
+
+def test_bf16_autocast_runs_the_features_in_bf16_and_the_solver_in_fp32() -> None:
+    from sibcl_fg.train import LossModule
+
+    torch.manual_seed(0)
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    model = SIBCLModel(ModelConfig(**SEARCH))
+    seen = {}
+
+    def hook(module, inputs, output) -> None:
+        seen.setdefault("dtype", output[0][0].dtype)
+
+    model.gafe.register_forward_hook(hook)
+    loss = LossModule(model, "bf16")(batch)  # CPU autocast, as CUDA's
+    assert seen["dtype"] == torch.bfloat16
+    assert loss["total"].dtype == torch.float32 and torch.isfinite(loss["total"])
+    loss["total"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pred = model(batch)
+    assert pred["pose"].dtype == torch.float32 and pred["covariance"].dtype == torch.float32
