@@ -7,11 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.errors import DataError  # defined in sibcl_fg.errors, still importable from here
+
 N_OXTS_FIELDS = 30
-
-
-class DataError(ValueError):
-    """A dataset file that is missing or does not have the expected content."""
 
 
 def read_oxts_packet(path: str | Path) -> np.ndarray:
