@@ -1,42 +1,56 @@
 #!/bin/bash
-# Evaluate the bundled model end to end (single-frame Table I, fix calibration, sequences,
-# demo, fusion-only benchmark). Used for the README numbers; each step writes under outputs/.
-#   scripts/final_eval.sh CHECKPOINT
+# Evaluate a model end to end (single-frame Table I on the validation and the nine held-out
+# towns in both modes, with crop jitter and from the true pose; the fix calibration on the
+# validation towns; then the sequential runs). Used for the README numbers; writes outputs/.
+#   scripts/final_eval.sh CHECKPOINT [single]      (single: stop after the single-frame part)
+# Worlds: scripts/gen_worlds.sh val and test. The paper's protocol: +-10 m / +-30 deg priors
+# (--init-seed 1), the crop at the GPS point, 5000 points, a 512 px crop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CK=${1:?checkpoint}
 BIN=.venv/bin
-drive_of() { ls "$1"/raw_data/*/ | grep _drive_ | head -1; }
+VAL="suburb_201 downtown_202 rural_203"
+TEST="suburb_401 downtown_402 rural_403 suburb_404 downtown_405 rural_406 suburb_407 downtown_408 rural_409"
 step() { echo "[final_eval] $(date +%H:%M:%S) $*" >&2; }
-
-step bundle; $BIN/python scripts/bundle_model.py "$CK"
-for t in suburb_201 downtown_202 rural_203; do
-  step "evaluate $t"
-  $BIN/sibcl-fg evaluate --data data/eval/$t --split data/eval/$t/eval_sub_files.txt --init-seed 1 \
-    --out outputs/eval_final/$t sample.n_points=5000 sample.sat_size_px=512 > outputs/eval_final_$t.log 2>&1
+split_of() { [ -f "$1/eval_sub_files.txt" ] || cut -d' ' -f1 "$1/test1_files.txt" > "$1/eval_sub_files.txt"; echo "$1/eval_sub_files.txt"; }
+where() { case " $VAL " in *" $1 "*) echo data/val/$1 ;; *) echo data/test/$1 ;; esac; }
+ev() {  # ev OUT TOWN [overrides / options ...]
+  local out=$1 t=$2; shift 2
+  [ -f "$out/metrics.json" ] && return 0
+  local d; d=$(where "$t")
+  $BIN/sibcl-fg evaluate --data "$d" --split "$(split_of "$d")" --checkpoint "$CK" --init-seed 1 \
+    --out "$out" sample.n_points=5000 sample.sat_size_px=512 "$@" > "$out.log" 2>&1
+}
+mkdir -p outputs/eval_final
+for mode in search lm; do
+  for t in $VAL $TEST; do step "evaluate $mode $t"; ev outputs/eval_final/$mode/$t $t model.mode=$mode; done
+  runs=""; for t in $VAL $TEST; do runs="$runs $t=outputs/eval_final/$mode/$t"; done
+  $BIN/python scripts/table1.py $runs --group-by-style --calibrate-on "${VAL// /,}" \
+    --out outputs/eval_final/table1_$mode.json > outputs/eval_final/table1_$mode.md
 done
-for t in suburb_201 downtown_202 rural_203; do
+for t in $TEST; do step "jitter $t"; ev outputs/eval_final/jitter10/$t $t sample.crop_jitter_m=10; done
+for t in $TEST; do
+  step "from the truth $t"
+  ev outputs/eval_final/truth/$t $t --init-lateral 0 --init-longitudinal 0 --init-yaw 0
+done
+runs=""; for t in $TEST; do runs="$runs $t=outputs/eval_final/jitter10/$t"; done
+$BIN/python scripts/table1.py $runs --group-by-style > outputs/eval_final/table1_jitter10.md
+runs=""; for t in $TEST; do runs="$runs outputs/eval_final/truth/$t"; done
+$BIN/python scripts/bias_report.py $runs --out outputs/eval_final/bias_truth.json > /dev/null
+[ "${2:-}" = single ] && { step "single-frame part done"; exit 0; }
+
+drive_of() { ls "$1"/raw_data/*/ | grep _drive_ | head -1; }
+for t in $VAL; do
   step "calibration run $t"
-  $BIN/sibcl-fg smooth --data data/eval/$t --drive "$(drive_of data/eval/$t)" --mode single \
-    --out outputs/calib_final/$t calibration= progress=false > outputs/calib_final_$t.log 2>&1
+  $BIN/sibcl-fg smooth --data data/val/$t --drive "$(drive_of data/val/$t)" --mode single \
+    --checkpoint "$CK" --out outputs/calib_final/$t calibration= progress=false > outputs/calib_final_$t.log 2>&1
 done
 step calibrate
 $BIN/sibcl-fg calibrate --run outputs/calib_final/suburb_201 --run outputs/calib_final/downtown_202 \
-  --run outputs/calib_final/rural_203 --out sibcl_fg/assets/sibcl_default_calib.json
-$BIN/python scripts/bundle_model.py "$CK" --eval suburb_201=outputs/eval_final/suburb_201/metrics.json \
-  downtown_202=outputs/eval_final/downtown_202/metrics.json rural_203=outputs/eval_final/rural_203/metrics.json
+  --run outputs/calib_final/rural_203 --out outputs/calib_final/calib.json
 step "sequences"
 $BIN/python scripts/bench_smooth.py --data data/seq/downtown_302 data/seq/rural_303 \
   --modes odometry,single,offline --out outputs/bench_smooth_main.json progress=false > /dev/null
-step "outliers"
-$BIN/python scripts/bench_smooth.py --data data/seq/downtown_302 --modes offline --label outliers20 \
-  --out outputs/bench_smooth_outliers.json progress=false fix_outlier_fraction=0.2 > /dev/null
-step "outage"
-$BIN/python scripts/bench_smooth.py --data data/seq/downtown_302 --modes offline --label gap30 \
-  --out outputs/bench_smooth_gap.json progress=false "outages_s=[[5,35]]" > /dev/null
 step demo
 $BIN/sibcl-fg demo > outputs/demo_final.log 2>&1
-step "fusion benchmark"
-$BIN/python scripts/bench_fusion.py --fix-errors outputs/eval_final/*/per_frame.csv \
-  --out outputs/bench_fusion_final.json > /dev/null
 step done

@@ -92,6 +92,8 @@ CSV_COLUMNS: tuple[str, ...] = (
     "quality",  # fix quality in [0, 1] (search peak mass; 1 in the paper's mode)
     "cost",  # final weighted LM cost
     "search_ms",  # per-frame share of the batch's search time
+    "peak_mass",  # search probability mass around its best peak (quality feature)
+    "cost_mean",  # final LM cost per valid point (quality feature)
 )
 
 
@@ -258,6 +260,8 @@ def records_of_batch(
     search_ms = per_frame_ms("search_ms")
     quality = _as_numpy(pred.get("quality"), (n,), float("nan"))
     cost = _as_numpy(pred.get("cost"), (n,), float("nan"))
+    peak_mass = _as_numpy(pred.get("peak_mass"), (n,), float("nan"))
+    cost_mean = _as_numpy(pred.get("cost_mean"), (n,), float("nan"))
     est_lat, est_lon = _latlon(batch, pose[:, :2].numpy())
     gt_pose = batch.pose_gt.data.detach().cpu().double().reshape(n, 3).numpy()
     gt_lat, gt_lon = _latlon(batch, gt_pose[:, :2])
@@ -295,6 +299,8 @@ def records_of_batch(
             "quality": float(quality[i]),
             "cost": float(cost[i]),
             "search_ms": search_ms,
+            "peak_mass": float(peak_mass[i]),
+            "cost_mean": float(cost_mean[i]),
             "loss": loss,
         })  # fmt: skip
     return out

@@ -72,7 +72,10 @@ class ModelConfig:
     search: SearchConfig = field(default_factory=SearchConfig)
     search_level: int = 0  # pyramid level of the search (0 = coarsest); LM on the finer ones
     search_weight: float = 1.0  # weight of the search's NLL in the training loss
-    min_quality: float = 0.0  # a fix whose quality (search peak mass) is lower is `failed`
+    min_quality: float = 0.0  # a fix whose quality is lower is `failed`
+    # quality = sigmoid(q0 + q1 logit(search peak mass) + q2 cost per point) (fitted on the
+    # validation towns by scripts/fit_quality.py; the default is the peak mass itself)
+    quality_coef: tuple[float, float, float] = (0.0, 1.0, 0.0)
     pab: bool = True  # the pose-aware branch loss
     pab_alpha: float = 10.0
     beta_low: float = 10.0  # px, mean reprojection distance at the prior: below -> beta = 0
@@ -257,6 +260,7 @@ class SIBCLModel(nn.Module):
             "failed": failed,
             "covariance": res.covariance,
             "quality": quality,
+            **self.quality_features(search, res),
             "cost": res.cost,
             "search": search,
             "pose_start": start,
@@ -326,17 +330,34 @@ class SIBCLModel(nn.Module):
         pick = torch.arange(B, device=best.device) * k + best
         res.pose, res.failed = res.pose[pick], res.failed[pick]
         res.covariance, res.cost = res.covariance[pick], res.cost[pick]
+        res.n_valid = res.n_valid[pick] if res.n_valid is not None else None
         res.level_poses = [p[pick] for p in res.level_poses]
         res.iterates = [p[pick] for p in res.iterates]
         return res
 
     @staticmethod
-    def quality(search: SearchResult | None, res: Any) -> torch.Tensor:
-        """(B,) in [0, 1]: the search's probability mass around its best peak (1 without a
-        search: the paper's mode has no such score)."""
+    def quality_features(search: SearchResult | None, res: Any) -> dict[str, torch.Tensor]:
+        """(B,) each: the search's probability mass around its best peak (NaN without a
+        search) and the final LM cost per valid point."""
+        n = res.n_valid if res.n_valid is not None else torch.ones_like(res.cost)
+        cost_mean = res.cost / n.to(res.cost.dtype).clamp(min=1)
+        if search is None:
+            mass = torch.full_like(res.pose[:, 0], math.nan)
+        else:
+            mass = search.peak_mass.to(res.pose.dtype)
+        return {"peak_mass": mass, "cost_mean": cost_mean.to(res.pose.dtype)}
+
+    def quality(self, search: SearchResult | None, res: Any) -> torch.Tensor:
+        """(B,) in [0, 1]: ``sigmoid(q0 + q1 logit(peak mass) + q2 cost per point)`` with
+        ``cfg.quality_coef`` (the peak mass itself by default); 1 without a search (the
+        paper's mode has no such score)."""
         if search is None:
             return torch.ones_like(res.pose[:, 0])
-        return search.peak_mass.to(res.pose.dtype)
+        f = self.quality_features(search, res)
+        q0, q1, q2 = (float(c) for c in self.cfg.quality_coef)
+        p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
+        cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
+        return torch.sigmoid(q0 + q1 * torch.logit(p) + q2 * cost)
 
     @torch.no_grad()
     def predict(

@@ -102,6 +102,7 @@ class SolverResult:
     level_poses: list[Tensor] = field(default_factory=list)  # (B, 3) at the end of each level
     cost: Tensor | None = None  # (B,) final weighted robust cost sum_i w_i rho(||r_i||^2)
     iterations: list[int] = field(default_factory=list)  # iterations run per level (diagnostic)
+    n_valid: Tensor | None = None  # (B,) points valid at the final pose on the finest level
 
 
 @dataclass
@@ -773,6 +774,7 @@ class LMSolver(nn.Module):
             level_poses=level_poses,
             cost=cost,
             iterations=n_iters,
+            n_valid=ev.n_valid,
         )
 
 

@@ -1,0 +1,99 @@
+"""Fit the fix quality score on validation runs: P(position error < 1 m) from the search's peak
+mass and the LM's cost per point (logistic regression); print JSON.
+
+    python scripts/fit_quality.py RUN_DIR [RUN_DIR ...] [--precision 0.9] [--out FILE]
+
+RUN_DIRs are `sibcl-fg evaluate` outputs of the validation towns in search mode (columns
+``peak_mass``, ``cost_mean``, errors). The result ``quality_coef = (q0, q1, q2)`` goes into
+the model config (``model.quality_coef``): quality = sigmoid(q0 + q1 logit(mass) + q2 cost).
+``min_quality`` is the lowest threshold whose kept fixes are good with ``--precision`` on the
+fitting runs (None when no threshold reaches it). Fit on validation towns only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sibcl_fg.eval.confidence import GOOD_FIX_M, auc
+from sibcl_fg.evaluate import read_per_frame_csv
+
+
+def features(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) design matrix [1, logit(mass), cost] and (N,) good-fix labels."""
+    mass = np.array([np.nan if r.get("peak_mass") is None else r["peak_mass"] for r in rows])
+    cost = np.array([np.nan if r.get("cost_mean") is None else r["cost_mean"] for r in rows])
+    p = np.clip(np.nan_to_num(mass, nan=0.5), 1e-6, 1 - 1e-6)
+    c = np.nan_to_num(cost, nan=0.0, posinf=1e3)
+    X = np.stack([np.ones_like(p), np.log(p / (1 - p)), c], 1)
+    e = np.array([np.hypot(r["east_m"], r["north_m"]) for r in rows])
+    return X, e < GOOD_FIX_M
+
+
+def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1e-3, iters: int = 50) -> np.ndarray:
+    """Newton / IRLS with a small ridge (not on the intercept)."""
+    w = np.zeros(X.shape[1])
+    R = np.eye(X.shape[1]) * l2
+    R[0, 0] = 0.0
+    for _ in range(iters):
+        z = np.clip(X @ w, -30, 30)
+        p = 1.0 / (1.0 + np.exp(-z))
+        g = X.T @ (p - y) + R @ w
+        H = (X * (p * (1 - p))[:, None]).T @ X + R + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(H, g)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--precision", type=float, default=0.9)
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args()
+    rows: list[dict] = []
+    for run in a.runs:
+        path = run / "per_frame.csv"
+        if not path.is_file():
+            sys.exit(f"{path}: not found (expected an `sibcl-fg evaluate` output folder)")
+        r = read_per_frame_csv(path)
+        if r and r[0].get("peak_mass") is None:
+            sys.exit(f"{path}: no peak_mass column (search mode, this version)")
+        rows += r
+    X, y = features(rows)
+    if y.all() or not y.any():
+        sys.exit("need both good and bad fixes to fit a quality score")
+    w = fit_logistic(X, y.astype(np.float64))
+    q = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -30, 30)))
+    min_q = None
+    for t in np.unique(q):
+        kept = q >= t
+        if kept.sum() >= 5 and y[kept].mean() >= a.precision:
+            min_q = float(t)
+            break
+    doc = {
+        "quality_coef": [float(v) for v in w],
+        "n": int(len(y)),
+        "good_pct": float(100 * y.mean()),
+        "auc_fit": auc(q, y),
+        "auc_peak_mass": auc(X[:, 1], y),
+        "auc_neg_cost": auc(-X[:, 2], y),
+        "min_quality": min_q,
+        "kept_pct_at_min_quality": None if min_q is None else float(100 * (q >= min_q).mean()),
+        "precision": a.precision,
+        "runs": [str(r) for r in a.runs],
+    }
+    text = json.dumps(doc, indent=1)
+    if a.out:
+        a.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
