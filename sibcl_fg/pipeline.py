@@ -358,6 +358,7 @@ class _FrameState:
     roll_pitch: np.ndarray  # (2,) rad
     height_m: float  # IMU height in the local frame
     prior: np.ndarray  # (3,) the refinement's start
+    prior_cov: np.ndarray | None = None  # (3, 3) its world covariance (m^2, m rad, rad^2)
     fix: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     fix_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
     fix_failed: bool = True
@@ -486,7 +487,8 @@ def smooth(
             timing["odometry_s"] += time.perf_counter() - t0
 
         # prior of the refinement
-        if not states or cfg.mode == "single":
+        from_box = not states or cfg.mode == "single"  # the paper's prior box: its window
+        if from_box:
             off = sample_init_offset(key, cfg.sample.init)
             prior = apply_offset(MapPose(torch.tensor(gt)), *off).numpy().astype(np.float64)
             pred_cov = prior_cov0
@@ -501,7 +503,8 @@ def smooth(
             prior, pred_cov = smoother.predict(delta, dts[-1])
             timing["fusion_s"] += time.perf_counter() - t0
         st = _FrameState(index, fr.name, fr.timestamp, gt, rp, float(fr.T_imu2enu[2, 3]),
-                         np.asarray(prior, np.float64))  # fmt: skip
+                         np.asarray(prior, np.float64),
+                         None if from_box else np.asarray(pred_cov, np.float64))  # fmt: skip
 
         # satellite fix
         fix_allowed = uses_model and not _in_outage(fr.timestamp - t_first, cfg.outages_s)
@@ -687,6 +690,25 @@ def load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
     return model, path, device
 
 
+SEARCH_MIN_WINDOW_M = 3.0
+"""m: the smallest half window of the search around a fused prior."""
+
+
+def _search_window(model: Any, st: _FrameState, crop: Any) -> torch.Tensor | None:
+    """(1,) half window of the search: 3 sigma of the prior's position covariance, at least
+    :data:`SEARCH_MIN_WINDOW_M`, at most the crop's half side less 5 m (None: the model's
+    configured window, e.g. the paper's prior box of frame 0 or mode single)."""
+    if getattr(model.cfg, "mode", "lm") != "search" or st.prior_cov is None:
+        return None
+    C = np.asarray(st.prior_cov, np.float64)[:2, :2]
+    if not np.all(np.isfinite(C)):
+        return None
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
+    half = crop.gamma * crop.size / 2.0 - 5.0
+    w = min(max(3.0 * sigma, SEARCH_MIN_WINDOW_M), half)
+    return torch.tensor([w], dtype=torch.float64)
+
+
 def _refine(
     cfg: SmoothConfig,
     model: Any,
@@ -725,7 +747,7 @@ def _refine(
     )  # fmt: skip
     batch = sample_to(collate_samples([sample]), device)
     timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
-    pred = model.predict(batch, levels)
+    pred = model.predict(batch, levels, _search_window(model, st, crop))
     timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3
     timing["lm_s"] += pred["timing"]["lm_ms"] / 1e3
     pose_crop = pred["pose"][0].detach().cpu().double().numpy()

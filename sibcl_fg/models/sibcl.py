@@ -164,6 +164,7 @@ class SIBCLModel(nn.Module):
         self.solver = LMSolver(cfg.solver, n_levels=len(cfg.strides))
         # log of the search softmax temperature (learned; unused in mode "lm")
         self.search_log_tau = nn.Parameter(torch.tensor(math.log(cfg.search.tau_init)))
+        self._window_m: torch.Tensor | None = None  # per-call search windows (forward)
 
     # ------------------------------------------------------------------ helpers
     def count_parameters(self, trainable_only: bool = False) -> int:
@@ -193,10 +194,13 @@ class SIBCLModel(nn.Module):
         self,
         batch: Sample,
         sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        search_window_m: torch.Tensor | None = None,
     ) -> dict[str, Any]:
         """Refine ``batch.pose_init``; ``sat_levels`` (optional) are precomputed satellite
         GaFE levels of exactly ``batch.satellite`` (e.g. sliced from a cached larger window),
-        whose side must then be a multiple of the coarsest stride."""
+        whose side must then be a multiple of the coarsest stride; ``search_window_m`` (B,)
+        optional per-frame half windows of the search (m; e.g. 3 sigma of a fused prior)."""
+        self._window_m = search_window_m
         image, sat = batch.image, batch.satellite
         t0 = time.perf_counter()
         # the solver maps crop pixels to level pixels as (uv + 0.5) * Ws / S - 0.5, exact for
@@ -245,7 +249,7 @@ class SIBCLModel(nn.Module):
         t2 = time.perf_counter()
         search, start, first = None, batch.pose_init.data, 0
         if self.cfg.mode == "search":
-            search = self.search(levels, points_level, mask, batch, S)
+            search = self.search(levels, points_level, mask, batch, S, self._window_m)
             start, first = search.poses[:, 0].detach(), int(self.cfg.search_level) + 1
         t3 = time.perf_counter()
         res = self._refine(points_level, mask, batch, S, start, levels, first, search)
@@ -364,9 +368,10 @@ class SIBCLModel(nn.Module):
         self,
         batch: Sample,
         sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        search_window_m: torch.Tensor | None = None,
     ) -> dict[str, Any]:
         """``forward`` without autograd (the train/eval mode is left as it is)."""
-        return self.forward(batch, sat_levels)
+        return self.forward(batch, sat_levels, search_window_m)
 
     # ------------------------------------------------------------------ loss
     def loss(self, batch: Sample, pred: dict[str, Any]) -> dict[str, torch.Tensor]:

@@ -231,6 +231,13 @@ def pose_search(
     gamma = proj.gamma.to(dev, torch.float64)  # (B,)
     step = gamma * stride / up  # (B,) m
     max_window = float(cfg.window_m) if window_m is None else float(window_m.max())
+    half_extent = float(gamma.min()) * S / 2.0
+    if max_window > half_extent:
+        raise ValueError(
+            f"search window +-{max_window:.1f} m is larger than the satellite crop "
+            f"(+-{half_extent:.1f} m: {int(S)} px x {float(gamma.min()):.3f} m/px / 2): use a "
+            "larger sample.sat_size_px or a smaller model.search.window_m"
+        )
     R = window_radius(max(max_window, 1e-6), float(step.min()))
     yaw_off = cfg.yaw_offsets_rad().to(dev)
     K = yaw_off.numel()
