@@ -222,8 +222,12 @@ def test_sharded_evaluation_equals_single_process(world_root, tmp_path):
     from sibcl_fg.models import ModelConfig, SIBCLModel
     from sibcl_fg.solver.lm import SolverConfig
 
+    from sibcl_fg.solver.search import SearchConfig
+
     torch.manual_seed(0)
-    cfg = ModelConfig(channels=(8, 8, 4), solver=SolverConfig(iterations=2))
+    # the 64 px crop is +-6.3 m: the search window must fit inside it
+    cfg = ModelConfig(channels=(8, 8, 4), solver=SolverConfig(iterations=2),
+                      search=SearchConfig(window_m=5.0))  # fmt: skip
     ckpt = save_checkpoint(
         tmp_path / "tiny.pt",
         SIBCLModel(cfg),

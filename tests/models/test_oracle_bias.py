@@ -135,6 +135,6 @@ def test_oracle_search_and_lm_from_the_prior_have_no_bias(oracle_batch: Sample) 
     print("oracle bias, search:", b_search, "search + LM:", b)
     assert b_search["kept"] >= 0.9 and b["kept"] >= 0.9
     for k in ("lateral", "longitudinal", "east", "north"):
-        assert abs(b_search[k]) < 0.4, b_search  # the lattice step is 1.6 m here
+        assert abs(b_search[k]) < 0.6, b_search  # lattice 1.6 m: quantisation is +-0.8 m
         assert abs(b[k]) < 0.1, b
     assert abs(b["yaw_deg"]) < 0.2, b
