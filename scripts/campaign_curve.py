@@ -1,0 +1,113 @@
+"""The training campaign's validation curve: CSV (and a PNG) from its log and extra evaluations.
+
+    python scripts/campaign_curve.py [--log outputs/campaign/log.jsonl] [--eval STEP=DIR ...]
+        [--batch 3] [--out campaign/curve.csv] [--png campaign/curve.png]
+
+Rows come from the log's validation lines (``kind == "val"``) and from ``--eval STEP=DIR``
+(``sibcl-fg evaluate`` outputs on the same validation split, e.g. of the starting weights at
+step 0 or of ``last.pt`` between validations). Columns: step, samples (step x batch),
+train_hours (wall clock of the training processes up to that step, summed over the stretches
+of the log), source, position / lateral / longitudinal / yaw medians and lost share.
+Existing rows of ``--out`` are kept (a campaign spans sessions); a step is written once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+COLUMNS = ("step", "samples", "train_hours", "source", "position_median_m", "lateral_median_m",
+           "longitudinal_median_m", "yaw_median_deg", "lost_pct")  # fmt: skip
+
+
+def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> dict:
+    def med(axis: str) -> float | None:
+        v = (m.get(axis) or {}).get("median")
+        return None if v is None else round(float(v), 4)
+
+    pos = m.get("position_median_m")
+    return {"step": step, "samples": step * batch,
+            "train_hours": None if hours is None else round(hours, 3), "source": source,
+            "position_median_m": None if pos is None else round(float(pos), 4),
+            "lateral_median_m": med("lateral"), "longitudinal_median_m": med("longitudinal"),
+            "yaw_median_deg": med("yaw"), "lost_pct": m.get("lost_pct")}  # fmt: skip
+
+
+def train_hours(log: list[dict]) -> dict[int, float]:
+    """Step -> wall-clock hours of training up to it (``time`` restarts with each stretch)."""
+    out, offset, last_t = {}, 0.0, 0.0
+    for e in log:
+        t = float(e.get("time", 0.0))
+        if t < last_t:  # a new stretch
+            offset += last_t
+        last_t = t
+        out[int(e["step"])] = (offset + t) / 3600.0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--log", type=Path, default=Path("outputs/campaign/log.jsonl"))
+    ap.add_argument("--eval", nargs="*", default=[])
+    ap.add_argument("--batch", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=Path("campaign/curve.csv"))
+    ap.add_argument("--png", type=Path, default=Path("campaign/curve.png"))
+    a = ap.parse_args()
+    log = (
+        [json.loads(ln) for ln in a.log.read_text().splitlines() if ln.strip()]
+        if a.log.is_file()
+        else []
+    )
+    hours = train_hours(log)
+    rows: dict[tuple[int, str], dict] = {}
+    if a.out.is_file():
+        with open(a.out, newline="") as fh:
+            for r in csv.DictReader(fh):
+                rows[(int(r["step"]), r["source"])] = r
+    for e in log:
+        if e.get("kind") == "val":
+            st = int(e["step"])
+            rows[(st, "train_val")] = _row(st, a.batch, hours.get(st), "train_val", e["val"])
+    for item in a.eval:
+        step_s, _, path = item.partition("=")
+        m = json.loads((Path(path) / "metrics.json").read_text())
+        st = int(step_s)
+        rows[(st, "evaluate")] = _row(st, a.batch, hours.get(st, 0.0 if st == 0 else None),
+                                      "evaluate", m)  # fmt: skip
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    ordered = [rows[k] for k in sorted(rows)]
+    with open(a.out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, COLUMNS)
+        w.writeheader()
+        for r in ordered:
+            w.writerow({k: r.get(k) for k in COLUMNS})
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        for src, mk in (("train_val", "o-"), ("evaluate", "s--")):
+            pts = [
+                (int(r["samples"]), float(r["position_median_m"]))
+                for r in ordered
+                if r["source"] == src and r.get("position_median_m") not in (None, "")
+            ]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), mk, label=src)
+        ax.set_xlabel("training samples")
+        ax.set_ylabel("validation position median (m)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(a.png, dpi=110)
+    except ImportError:
+        pass
+    print(f"wrote {a.out} ({len(ordered)} rows)")
+
+
+if __name__ == "__main__":
+    main()
