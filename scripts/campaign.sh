@@ -4,9 +4,17 @@
 # max_time_s, resuming from OUT/last.pt; each stretch sees the towns that exist when it starts.
 #   scripts/campaign.sh [OUT] [key=value ...]     (default OUT: outputs/campaign)
 # Stop it with Ctrl-C or kill: last.pt is at most checkpoint_every steps old.
+# The committed state of the campaign lives in campaign/ (last.pt, best.pt, log.jsonl,
+# config.yaml, curve.csv): a fresh OUT starts from it, so a new session resumes the campaign;
+# scripts/campaign_save.sh copies OUT back there before a stop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-outputs/campaign}; shift || true
+if [ ! -f "$OUT/last.pt" ] && [ -f campaign/last.pt ]; then
+  mkdir -p "$OUT"
+  for f in last.pt best.pt log.jsonl config.yaml; do [ -f "campaign/$f" ] && cp "campaign/$f" "$OUT/$f"; done
+  echo "resuming the committed campaign (campaign/last.pt) in $OUT" >&2
+fi
 while true; do
   worlds=$(ls -d data/train/*/ 2>/dev/null | grep -v '\.tmp/$' || true)
   [ -n "$worlds" ] || { echo "no training town in data/train yet" >&2; sleep 60; continue; }

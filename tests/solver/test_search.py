@@ -47,6 +47,15 @@ def _problem(B: int = 2, C: int = 32, N: int = 3000, seed: int = 0):
     return Fm, A, f, inside, pts, proj, gt
 
 
+def _search(prob, prior, valid=None, pts=None, cfg=None, **kw):
+    """pose_search on a ``_problem`` tuple (ground validity / points replaceable)."""
+    Fm, A, f, inside, pts0, proj, _ = prob
+    B, N = inside.shape
+    return pose_search(Fm, A, f, torch.ones(B, N), inside if valid is None else valid,
+                       pts0 if pts is None else pts, torch.ones(B, N, dtype=torch.bool), prior,
+                       proj, S, cfg or SearchConfig(), 0.02, **kw)  # fmt: skip
+
+
 def _run(prior, cfg=None, **kw):
     Fm, A, f, inside, pts, proj, gt = _problem(**kw)
     B, N = inside.shape
@@ -110,21 +119,7 @@ def test_window_masks_nodes_outside_a_smaller_window() -> None:
     Fm, A, f, inside, pts, proj, gt = _problem()
     B, N = inside.shape
     prior = gt + torch.tensor([[8.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    res = pose_search(
-        Fm,
-        A,
-        f,
-        torch.ones(B, N),
-        inside,
-        pts,
-        torch.ones(B, N, dtype=torch.bool),
-        prior,
-        proj,
-        S,
-        SearchConfig(),
-        0.02,
-        window_m=torch.tensor([3.0, 11.0]),
-    )
+    res = _search((Fm, A, f, inside, pts, proj, gt), prior, window_m=torch.tensor([3.0, 11.0]))
     # element 0: the truth is 8 m away, outside its 3 m window: the best pose stays inside it
     assert float((res.poses[0, 0, :2] - prior[0, :2]).abs().max()) <= 3.0 + 1e-4
     # element 1: its 11 m window holds the truth, found; it masks fewer nodes than element 0
@@ -138,39 +133,13 @@ def test_too_few_points_or_a_bad_prior_fail_without_raising() -> None:
     valid = torch.zeros(B, N, dtype=torch.bool)
     valid[1] = True
     prior = gt.clone()
-    res = pose_search(
-        Fm,
-        A,
-        f,
-        torch.ones(B, N),
-        valid,
-        pts,
-        torch.ones(B, N, dtype=torch.bool),
-        prior,
-        proj,
-        S,
-        SearchConfig(),
-        0.02,
-    )
+    res = _search((Fm, A, f, inside, pts, proj, gt), prior, valid=valid)
     assert res.failed.tolist() == [True, False]
     assert torch.equal(res.poses[0, 0], prior[0])
     prior[1, 0] = float("nan")
     pts_bad = pts.clone()
     pts_bad[0, :10] = float("inf")
-    res = pose_search(
-        Fm,
-        A,
-        f,
-        torch.ones(B, N),
-        inside,
-        pts_bad,
-        torch.ones(B, N, dtype=torch.bool),
-        prior,
-        proj,
-        S,
-        SearchConfig(),
-        0.02,
-    )
+    res = _search((Fm, A, f, inside, pts, proj, gt), prior, pts=pts_bad)
     assert res.failed.tolist() == [False, True]
     assert torch.isfinite(res.logits).all()
 
