@@ -55,6 +55,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--precision", type=float, default=0.9)
+    ap.add_argument("--features", choices=("both", "mass", "cost"), default="both",
+                    help="which quality features to use (the other's weight is 0)")  # fmt: skip
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     rows: list[dict] = []
@@ -69,7 +71,9 @@ def main() -> None:
     X, y = features(rows)
     if y.all() or not y.any():
         sys.exit("need both good and bad fixes to fit a quality score")
-    w = fit_logistic(X, y.astype(np.float64))
+    use = {"both": [0, 1, 2], "mass": [0, 1], "cost": [0, 2]}[a.features]
+    w = np.zeros(3)
+    w[use] = fit_logistic(X[:, use], y.astype(np.float64))
     q = 1.0 / (1.0 + np.exp(-np.clip(X @ w, -30, 30)))
     min_q = None
     for t in np.unique(q):
@@ -87,6 +91,7 @@ def main() -> None:
         "min_quality": min_q,
         "kept_pct_at_min_quality": None if min_q is None else float(100 * (q >= min_q).mean()),
         "precision": a.precision,
+        "features": a.features,
         "runs": [str(r) for r in a.runs],
     }
     text = json.dumps(doc, indent=1)

@@ -12,7 +12,7 @@ model:
   shared_weights: true
   points: lidar
   solver:
-    iterations: 10
+    iterations: 5
     robust: barron
     robust_scale: 0.1
     learn_damping: true
@@ -22,6 +22,25 @@ model:
     stop_rot_rad: 0.00017
     min_points: 10
     max_step_m: 5.0
+  mode: search
+  search:
+    window_m: 10.0
+    window_yaw_deg: 30.0
+    yaw_step_deg: 2.5
+    upsample: 2
+    n_points: 512
+    top_k: 3
+    refine_top_k: 1
+    min_points: 10
+    tau_init: 0.02
+    peak_radius: 1
+  search_level: 0
+  search_weight: 1.0
+  min_quality: 0.0
+  quality_coef:
+  - 0.0
+  - 1.0
+  - 0.0
   pab: true
   pab_alpha: 10.0
   beta_low: 10.0
@@ -35,12 +54,13 @@ data:
   layout: patches
   sample:
     image_size:
-    - 624
-    - 192
-    n_points: 2000
-    sat_size_px: 384
+    - 416
+    - 128
+    n_points: 1000
+    sat_size_px: 256
     min_depth_m: 0.5
     max_depth_m: 120.0
+    crop_jitter_m: 10.0
     init:
       lateral_m: 10.0
       longitudinal_m: 10.0
@@ -50,24 +70,30 @@ data:
   options: {}
   train_options:
     vary_per_epoch: true
+    augment:
+      enabled: true
+      sat_rotation_deg: 180.0
+  val_crop_jitter_m: 0.0
 optim:
-  lr: 0.0002
+  lr: 0.0001
   betas:
   - 0.9
   - 0.999
   weight_decay: 0.0
   grad_clip: 10.0
 batch_size: 3
-epochs: 50
+epochs: 1000
 max_steps: null
-max_time_s: 5700.0
+max_time_s: 1800.0
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 300
-val_max_frames: 30
+val_every: 100
+val_max_frames: 120
 val_batch_size: 1
 best_metric: position_median_m
-checkpoint_every: 50
+checkpoint_every: 25
 device: auto
 find_unused_parameters: true
+init_weights: sibcl_fg/assets/sibcl_default.pt
+amp: 'off'
