@@ -60,7 +60,13 @@ def main() -> None:
         if a.log.is_file()
         else []
     )
-    hours = train_hours(log)
+    hours_logged = train_hours(log)
+
+    def hours_at(step: int) -> float | None:
+        """Hours at the last logged step <= ``step`` (0 at step 0)."""
+        done = [s for s in hours_logged if s <= step]
+        return hours_logged[max(done)] if done else (0.0 if step == 0 else None)
+
     rows: dict[tuple[int, str], dict] = {}
     if a.out.is_file():
         with open(a.out, newline="") as fh:
@@ -69,13 +75,12 @@ def main() -> None:
     for e in log:
         if e.get("kind") == "val":
             st = int(e["step"])
-            rows[(st, "train_val")] = _row(st, a.batch, hours.get(st), "train_val", e["val"])
+            rows[(st, "train_val")] = _row(st, a.batch, hours_at(st), "train_val", e["val"])
     for item in a.eval:
         step_s, _, path = item.partition("=")
         m = json.loads((Path(path) / "metrics.json").read_text())
         st = int(step_s)
-        rows[(st, "evaluate")] = _row(st, a.batch, hours.get(st, 0.0 if st == 0 else None),
-                                      "evaluate", m)  # fmt: skip
+        rows[(st, "evaluate")] = _row(st, a.batch, hours_at(st), "evaluate", m)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     ordered = [rows[k] for k in sorted(rows)]
     with open(a.out, "w", newline="") as fh:
