@@ -221,7 +221,6 @@ def test_sharded_evaluation_equals_single_process(world_root, tmp_path):
     """The real model (tiny, untrained) through the CLI on 1 and on 2 processes."""
     from sibcl_fg.models import ModelConfig, SIBCLModel
     from sibcl_fg.solver.lm import SolverConfig
-
     from sibcl_fg.solver.search import SearchConfig
 
     torch.manual_seed(0)
