@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.errors import DataError
 from sibcl_fg.eval.metrics import signed_stats
-from sibcl_fg.evaluate import read_per_frame_csv
+from sibcl_fg.evaluate import read_run
 
 SECTORS = {"E": 0.0, "N": 90.0, "W": 180.0, "S": -90.0}
 AXES = {"lateral_m": "lateral_m", "longitudinal_m": "longitudinal_m", "yaw_deg": "yaw_deg",
@@ -40,12 +41,10 @@ def report(runs: list[Path]) -> dict:
     doc: dict = {"runs": {}, "pooled": {}}
     pooled: list[dict] = []
     for run in runs:
-        path = run / "per_frame.csv"
-        if not path.is_file():
-            sys.exit(f"{path}: not found (expected an `sibcl-fg evaluate` output folder)")
-        rows = read_per_frame_csv(path)
-        if rows and rows[0].get("east_m") is None:
-            sys.exit(f"{path}: no east_m / north_m columns (written by an older version)")
+        try:
+            rows = read_run(run, need=("east_m", "north_m", "gt_heading_deg"))
+        except DataError as err:
+            sys.exit(str(err))
         doc["runs"][str(run)] = summarise(rows)
         pooled.extend(rows)
     doc["pooled"]["all"] = summarise(pooled)

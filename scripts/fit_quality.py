@@ -19,14 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from sibcl_fg.eval.confidence import GOOD_FIX_M, auc
-from sibcl_fg.evaluate import read_per_frame_csv
+from sibcl_fg.errors import DataError
+from sibcl_fg.eval.confidence import GOOD_FIX_M, auc, record_column
+from sibcl_fg.evaluate import read_run
 
 
 def features(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) design matrix [1, logit(mass), cost] and (N,) good-fix labels."""
-    mass = np.array([np.nan if r.get("peak_mass") is None else r["peak_mass"] for r in rows])
-    cost = np.array([np.nan if r.get("cost_mean") is None else r["cost_mean"] for r in rows])
+    mass = record_column(rows, "peak_mass")
+    cost = record_column(rows, "cost_mean")
     p = np.clip(np.nan_to_num(mass, nan=0.5), 1e-6, 1 - 1e-6)
     c = np.nan_to_num(cost, nan=0.0, posinf=1e3)
     X = np.stack([np.ones_like(p), np.log(p / (1 - p)), c], 1)
@@ -61,13 +62,10 @@ def main() -> None:
     a = ap.parse_args()
     rows: list[dict] = []
     for run in a.runs:
-        path = run / "per_frame.csv"
-        if not path.is_file():
-            sys.exit(f"{path}: not found (expected an `sibcl-fg evaluate` output folder)")
-        r = read_per_frame_csv(path)
-        if r and r[0].get("peak_mass") is None:
-            sys.exit(f"{path}: no peak_mass column (search mode, this version)")
-        rows += r
+        try:
+            rows += read_run(run, need=("peak_mass", "cost_mean"))
+        except DataError as err:
+            sys.exit(f"{err} (fit on search-mode runs)")
     X, y = features(rows)
     if y.all() or not y.any():
         sys.exit("need both good and bad fixes to fit a quality score")

@@ -22,26 +22,24 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from sibcl_fg.eval.confidence import confidence_report, fit_cov_scale, record_errors
-from sibcl_fg.evaluate import metrics_of_records, read_per_frame_csv
+from sibcl_fg.errors import DataError
+from sibcl_fg.eval.confidence import (
+    confidence_report,
+    fit_cov_scale,
+    kept_fixes,
+    record_errors,
+)
+from sibcl_fg.evaluate import metrics_of_records, read_run
 
 
 def _load(spec: str) -> tuple[str, list[dict]]:
     name, _, path = spec.partition("=")
     if not path:
         sys.exit(f"{spec}: expected NAME=RUN_DIR")
-    csv = Path(path) / "per_frame.csv"
-    if not csv.is_file():
-        sys.exit(f"{csv}: not found (expected an `sibcl-fg evaluate` output folder)")
-    return name, read_per_frame_csv(csv)
-
-
-def _kept(rows: list[dict], min_quality: float) -> np.ndarray:
-    q = np.array([np.nan if r.get("quality") is None else r["quality"] for r in rows])
-    f = np.array([r["failed"] for r in rows]) != 0
-    return ~f & (np.nan_to_num(q, nan=1.0) >= min_quality)
+    try:
+        return name, read_run(path)
+    except DataError as err:
+        sys.exit(str(err))
 
 
 def summarise(rows: list[dict], cov_scale: float, min_quality: float) -> dict:
@@ -96,7 +94,7 @@ def main() -> None:
         if missing:
             sys.exit(f"--calibrate-on: no run named {missing}")
         rows = [r for n in names for r in runs[n]]
-        keep = _kept(rows, a.min_quality)
+        keep = kept_fixes(rows, a.min_quality)
         e, P = record_errors(rows)
         fitted = fit_cov_scale(e[keep], P[keep])
         if fitted is None:

@@ -413,6 +413,21 @@ def read_per_frame_csv(path: str | Path) -> list[dict[str, Any]]:
     return out
 
 
+def read_run(run_dir: str | Path, need: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """The per-frame records of an ``evaluate`` output folder; :class:`DataError` naming the
+    file when it is missing or lacks a column of ``need`` (written by an older version)."""
+    from sibcl_fg.errors import DataError
+
+    path = Path(run_dir) / "per_frame.csv"
+    if not path.is_file():
+        raise DataError(f"{path}: not found (expected an `sibcl-fg evaluate` output folder)")
+    rows = read_per_frame_csv(path)
+    missing = [c for c in need if rows and rows[0].get(c) is None]
+    if missing:
+        raise DataError(f"{path}: no {' / '.join(missing)} column (an older version wrote it)")
+    return rows
+
+
 # --------------------------------------------------------------------------- config
 @dataclass
 class EvalConfig:

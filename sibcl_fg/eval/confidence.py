@@ -101,8 +101,20 @@ def reliability_table(
     return rows
 
 
-def _col(records: Sequence[Mapping[str, Any]], name: str) -> np.ndarray:
+def record_column(records: Sequence[Mapping[str, Any]], name: str) -> np.ndarray:
+    """(N,) float64 column of per-frame records (NaN where empty)."""
     return np.array([np.nan if r.get(name) is None else r[name] for r in records], np.float64)
+
+
+_col = record_column
+
+
+def kept_fixes(records: Sequence[Mapping[str, Any]], min_quality: float = 0.0) -> np.ndarray:
+    """(N,) bool: the fixes a consumer keeps: not failed and quality >= ``min_quality`` (a
+    frame without a quality score counts as 1)."""
+    quality = record_column(records, "quality")
+    failed = record_column(records, "failed") != 0
+    return ~failed & (np.nan_to_num(quality, nan=1.0) >= min_quality)
 
 
 def record_errors(records: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
@@ -131,9 +143,8 @@ def confidence_report(
     good = pos < GOOD_FIX_M
     quality = _col(records, "quality")
     cost = _col(records, "cost")
-    failed = _col(records, "failed") != 0
     sigma = np.sqrt(P[:, 0, 0] + P[:, 1, 1])
-    kept = ~failed & (np.nan_to_num(quality, nan=1.0) >= min_quality)
+    kept = kept_fixes(records, min_quality)
     v = nees(e[kept], P[kept])
     vf = v[np.isfinite(v)]
     return {
@@ -163,7 +174,9 @@ __all__ = [
     "auc",
     "confidence_report",
     "fit_cov_scale",
+    "kept_fixes",
     "nees",
+    "record_column",
     "record_errors",
     "reliability_table",
 ]

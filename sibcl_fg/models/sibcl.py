@@ -164,7 +164,6 @@ class SIBCLModel(nn.Module):
         self.solver = LMSolver(cfg.solver, n_levels=len(cfg.strides))
         # log of the search softmax temperature (learned; unused in mode "lm")
         self.search_log_tau = nn.Parameter(torch.tensor(math.log(cfg.search.tau_init)))
-        self._window_m: torch.Tensor | None = None  # per-call search windows (forward)
 
     # ------------------------------------------------------------------ helpers
     def count_parameters(self, trainable_only: bool = False) -> int:
@@ -200,7 +199,6 @@ class SIBCLModel(nn.Module):
         GaFE levels of exactly ``batch.satellite`` (e.g. sliced from a cached larger window),
         whose side must then be a multiple of the coarsest stride; ``search_window_m`` (B,)
         optional per-frame half windows of the search (m; e.g. 3 sigma of a fused prior)."""
-        self._window_m = search_window_m
         image, sat = batch.image, batch.satellite
         t0 = time.perf_counter()
         # the solver maps crop pixels to level pixels as (uv + 0.5) * Ws / S - 0.5, exact for
@@ -221,8 +219,8 @@ class SIBCLModel(nn.Module):
             grd_levels = [(f.float(), a.float()) for f, a in grd_levels]
             sat_levels = [(f.float(), a.float()) for f, a in sat_levels]
             with torch.autocast(device_type=image.device.type, enabled=False):
-                return self._match(batch, grd_levels, sat_levels, sat, t0)
-        return self._match(batch, grd_levels, sat_levels, sat, t0)
+                return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m)
+        return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m)
 
     def _match(
         self,
@@ -231,6 +229,7 @@ class SIBCLModel(nn.Module):
         sat_levels: list[tuple[torch.Tensor, torch.Tensor]],
         sat: torch.Tensor,
         t0: float,
+        search_window_m: torch.Tensor | None,
     ) -> dict[str, Any]:
         """Points, ground features at their projections, search and LM (see ``forward``)."""
         _sync(sat_levels[-1][0])
@@ -249,13 +248,14 @@ class SIBCLModel(nn.Module):
         t2 = time.perf_counter()
         search, start, first = None, batch.pose_init.data, 0
         if self.cfg.mode == "search":
-            search = self.search(levels, points_level, mask, batch, S, self._window_m)
+            search = self.search(levels, points_level, mask, batch, S, search_window_m)
             start, first = search.poses[:, 0].detach(), int(self.cfg.search_level) + 1
         t3 = time.perf_counter()
         res = self._refine(points_level, mask, batch, S, start, levels, first, search)
         _sync(res.pose)
         t4 = time.perf_counter()
-        quality = self.quality(search, res)
+        features = self.quality_features(search, res)
+        quality = self.quality(features) if search is not None else torch.ones_like(res.pose[:, 0])
         failed = res.failed | (quality < self.cfg.min_quality)
         if search is not None:
             failed = failed | search.failed
@@ -264,7 +264,7 @@ class SIBCLModel(nn.Module):
             "failed": failed,
             "covariance": res.covariance,
             "quality": quality,
-            **self.quality_features(search, res),
+            **features,
             "cost": res.cost,
             "search": search,
             "pose_start": start,
@@ -351,13 +351,10 @@ class SIBCLModel(nn.Module):
             mass = search.peak_mass.to(res.pose.dtype)
         return {"peak_mass": mass, "cost_mean": cost_mean.to(res.pose.dtype)}
 
-    def quality(self, search: SearchResult | None, res: Any) -> torch.Tensor:
-        """(B,) in [0, 1]: ``sigmoid(q0 + q1 logit(peak mass) + q2 cost per point)`` with
-        ``cfg.quality_coef`` (the peak mass itself by default); 1 without a search (the
-        paper's mode has no such score)."""
-        if search is None:
-            return torch.ones_like(res.pose[:, 0])
-        f = self.quality_features(search, res)
+    def quality(self, f: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B,) in [0, 1]: ``sigmoid(q0 + q1 logit(peak mass) + q2 cost per point)`` of
+        :meth:`quality_features` with ``cfg.quality_coef`` (the peak mass itself by default).
+        The paper's mode has no search, hence no such score: ``forward`` gives 1 there."""
         q0, q1, q2 = (float(c) for c in self.cfg.quality_coef)
         p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
         cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)

@@ -121,11 +121,11 @@ def select_points(valid: Tensor, m: int) -> tuple[Tensor, Tensor]:
     return order, torch.gather(valid, 1, order)
 
 
-def similarity(f: Tensor, w: Tensor, F_sat: Tensor, A_sat: Tensor) -> Tensor:
-    """``(B, M, Hs, Ws)``: ``w_i <f_i, A F>`` for every point and cell."""
-    B, C, Hs, Ws = F_sat.shape
-    G = (F_sat * A_sat).reshape(B, C, Hs * Ws)
-    sim = torch.bmm((f * w[..., None]).to(G.dtype), G)
+def similarity(f: Tensor, w: Tensor, G: Tensor) -> Tensor:
+    """``(B, M, Hs, Ws)``: ``w_i <f_i, G>`` for every point and cell of the (attention-weighted)
+    map ``G = A F`` ``(B, C, Hs, Ws)``."""
+    B, C, Hs, Ws = G.shape
+    sim = torch.bmm((f * w[..., None]).to(G.dtype), G.reshape(B, C, Hs * Ws))
     return sim.reshape(B, -1, Hs, Ws)
 
 
@@ -259,7 +259,7 @@ def pose_search(
     # node (a, b) of the lattice is level pixel (a + 0.5) / up - 0.5; bilinear interpolation
     # is linear, so upsampling the (C-channel) map equals upsampling the (M-channel) similarity
     G_up = _upsample(F_sat * A_sat, up)
-    sim_up = similarity(f, w, G_up, torch.ones_like(G_up[:, :1]))  # (B, M, Hl, Wl)
+    sim_up = similarity(f, w, G_up)  # (B, M, Hl, Wl)
 
     # lattice coordinates of every point under every yaw at zero shift
     poses_k = prior.to(torch.float64)[:, None, :].repeat(1, K, 1)
