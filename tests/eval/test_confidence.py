@@ -1,0 +1,87 @@
+"""Confidence of fixes (AUC, NEES, covariance scale, reliability), bootstrap intervals of the
+Table I medians and the signed bias, and the per-frame run reader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sibcl_fg.errors import DataError
+from sibcl_fg.eval.confidence import (
+    CHI2_3_MEDIAN,
+    auc,
+    confidence_report,
+    fit_cov_scale,
+    kept_fixes,
+    nees,
+    reliability_table,
+)
+from sibcl_fg.eval.metrics import bootstrap_ci, metrics_dict, signed_stats
+from sibcl_fg.evaluate import CSV_COLUMNS, per_frame_csv, read_run
+
+
+def test_auc_ranks_and_ties() -> None:
+    y = np.array([True, True, False, False])
+    assert auc([4, 3, 2, 1], y) == 1.0
+    assert auc([1, 2, 3, 4], y) == 0.0
+    assert auc([1, 1, 1, 1], y) == 0.5
+    assert auc([3, 1, 2, 0], y) == 0.75  # one of the four pairs ranked wrong
+    assert auc([np.nan, 1, 0, 0.5], y) == 0.5  # NaN ranks lowest
+    assert auc([1, 2], [True, True]) is None  # one class only
+
+
+def test_nees_and_the_fitted_scale_of_gaussian_errors() -> None:
+    rng = np.random.default_rng(0)
+    P = np.diag([0.04, 0.09, 1e-4])
+    e = rng.multivariate_normal(np.zeros(3), 4.0 * P, size=4000)  # covariance 4x too small
+    v = nees(e, np.broadcast_to(P, (4000, 3, 3)))
+    np.testing.assert_allclose(v[:3], np.einsum("ni,ij,nj->n", e[:3], np.linalg.inv(P), e[:3]))
+    assert np.median(v) == pytest.approx(4.0 * CHI2_3_MEDIAN, rel=0.1)
+    s = fit_cov_scale(e, np.broadcast_to(P, (4000, 3, 3)))
+    assert s == pytest.approx(4.0, rel=0.1)
+    bad = np.full((2, 3, 3), np.nan)
+    assert np.isnan(nees(e[:2], bad)).all() and fit_cov_scale(e[:2], bad) is None
+
+
+def test_reliability_bins_and_the_report_on_records() -> None:
+    rows = reliability_table([0.1, 0.1, 0.7, 9.0], [0.2, 0.0, 1.0, 3.0], edges_m=(0.0, 0.5, 5.0))
+    assert [r["n"] for r in rows] == [2, 1, 1] and rows[-1]["sigma_to_m"] is None
+    assert rows[0]["error_rms_m"] == pytest.approx(np.sqrt(0.02))
+    recs = []
+    for err, q, failed in [(0.2, 0.9, 0), (0.4, 0.8, 0), (3.0, 0.1, 0), (2.0, 0.2, 1)]:
+        recs.append({"east_m": err, "north_m": 0.0, "yaw_deg": 0.1, "quality": q,
+                     "cost": 1.0 - q, "failed": failed, "cov_ee": 0.04, "cov_en": 0.0,
+                     "cov_ey": 0.0, "cov_nn": 0.04, "cov_ny": 0.0, "cov_yy": 1e-4})  # fmt: skip
+    assert kept_fixes(recs, 0.5).tolist() == [True, True, False, False]
+    rep = confidence_report(recs, cov_scale=1.0, min_quality=0.5)
+    assert rep["auc"]["quality"] == 1.0 and rep["auc"]["neg_cost"] == 1.0
+    assert rep["n_kept"] == 2 and rep["kept_good_pct"] == 100.0
+
+
+def test_bootstrap_intervals_and_signed_bias() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.5, 1.0, 400)
+    lo, hi = bootstrap_ci(x)
+    assert lo < np.median(x) < hi and hi - lo < 0.4
+    assert bootstrap_ci(x) == (lo, hi)  # seeded: reproducible
+    assert bootstrap_ci([1.0]) == (None, None)
+    s = signed_stats(x)
+    assert s["ci95_mean"][0] < 0.5 < s["ci95_mean"][1]
+    m = metrics_dict(x, -x, 0.1 * x)
+    assert m["signed"]["longitudinal"]["median"] == pytest.approx(-np.median(x))
+    assert (
+        m["ci95_median"]["lateral"][0] <= m["lateral"]["median"] <= m["ci95_median"]["lateral"][1]
+    )
+    far = metrics_dict([6.0, 0.1], [0.0, 0.1], [0.0, 0.0])
+    assert far["lost_pct"] == 50.0
+
+
+def test_read_run_names_the_missing_file_or_column(tmp_path) -> None:
+    with pytest.raises(DataError, match="per_frame.csv: not found"):
+        read_run(tmp_path)
+    rec = {c: 0.0 for c in CSV_COLUMNS}
+    rec.update(index=0, frame_id="a/b/0.png", failed=0, peak_mass=None)
+    (tmp_path / "per_frame.csv").write_text(per_frame_csv([rec]))
+    assert len(read_run(tmp_path, need=("east_m",))) == 1
+    with pytest.raises(DataError, match="no peak_mass column"):
+        read_run(tmp_path, need=("peak_mass",))
