@@ -36,14 +36,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from sibcl_fg.config import atomic_write_file, to_dict
+from sibcl_fg.config import to_dict
+from sibcl_fg.errors import CheckpointError
+from sibcl_fg.io import atomic_write_file
 
 FORMAT = "sibcl_fg.checkpoint/1"
 """The ``format`` tag of a checkpoint dict."""
 
 
-class CheckpointError(ValueError):
-    """A file that is not a checkpoint, or a checkpoint that does not fit the model."""
 
 
 # --------------------------------------------------------------------------- RNG states

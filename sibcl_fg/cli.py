@@ -7,12 +7,12 @@ so `sibcl-fg --help` stays fast.
 from __future__ import annotations
 
 import logging
-import sys
 from pathlib import Path
 
 import typer
 
 from sibcl_fg import __version__
+from sibcl_fg.errors import EXPECTED_ERRORS
 
 app = typer.Typer(
     name="sibcl-fg",
@@ -27,26 +27,14 @@ log = logging.getLogger("sibcl_fg")
 
 EXIT_ERROR = 2
 """Exit status of an expected error (bad input: a config, data, checkpoint or output folder)."""
-_EXPECTED_ERRORS = (
-    ("sibcl_fg.config", "ConfigError"),
-    ("sibcl_fg.data.oxts", "DataError"),
-    ("sibcl_fg.checkpoint", "CheckpointError"),
-    ("sibcl_fg.outputs", "OutputError"),
-    ("sibcl_fg.models.vgg", "VGGWeightsError"),
-)
 _state = {"verbose": False}
 
 
 def _is_expected(err: BaseException) -> bool:
-    """True for the errors of bad input, which name the file or key (no traceback needed);
-    their modules are looked up only when loaded, so nothing heavy is imported here."""
+    """True for the errors of bad input, which name the file or key (no traceback needed)."""
     if isinstance(err, OSError) and err.filename is not None:
         return True  # a file that cannot be read or written (named)
-    for module, name in _EXPECTED_ERRORS:
-        cls = getattr(sys.modules.get(module), name, None)
-        if cls is not None and isinstance(err, cls):
-            return True
-    return False
+    return isinstance(err, EXPECTED_ERRORS)
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -61,7 +49,7 @@ def _out_dir(out: Path | None, command: str) -> tuple[Path, Path | None]:
     """``out``, or a new ``outputs/<command>/<timestamp>/`` (and its base for ``latest``)."""
     if out is not None:
         return out, None
-    from sibcl_fg.outputs import timestamped_dir
+    from sibcl_fg.io import timestamped_dir
 
     base = Path("outputs") / command
     return timestamped_dir(base), base
@@ -69,7 +57,7 @@ def _out_dir(out: Path | None, command: str) -> tuple[Path, Path | None]:
 
 def _update_latest(base: Path | None, out: Path) -> None:
     if base is not None:
-        from sibcl_fg.outputs import update_latest
+        from sibcl_fg.io import update_latest
 
         update_latest(base, out)
 
@@ -86,7 +74,7 @@ def _check_model(model: object, path: Path | None) -> None:
 
 def _check_world(root: Path) -> None:
     """Refuse a dataset root that a killed or failed ``synth`` left (it holds INCOMPLETE)."""
-    from sibcl_fg.outputs import refuse_incomplete
+    from sibcl_fg.io import refuse_incomplete
 
     refuse_incomplete(root)
 
@@ -421,9 +409,9 @@ def drift(
     """Compare KITTI- or TUM-format trajectories (what evo reads): ATE, RPE, drift."""
     import json
 
-    from sibcl_fg.config import atomic_write_text
     from sibcl_fg.eval.report import table_markdown
     from sibcl_fg.eval.trajectory import DRIFT_COLUMNS, drift_report
+    from sibcl_fg.io import atomic_write_text
 
     if fmt.lower() not in ("auto", "kitti", "tum"):
         raise typer.BadParameter(f"expected auto, kitti or tum, got {fmt!r}", param_hint="--format")
@@ -444,7 +432,7 @@ def calibrate(
     drives) so that their NEES is consistent; `smooth` reads it next to the checkpoint."""
     import json
 
-    from sibcl_fg.config import atomic_write_text
+    from sibcl_fg.io import atomic_write_text
     from sibcl_fg.pipeline import calibrate_fixes
 
     result = calibrate_fixes(list(run))

@@ -10,24 +10,19 @@ the resolved config next to an output, atomically.
 from __future__ import annotations
 
 import dataclasses
-import glob
 import logging
-import os
-import tempfile
 import types
 import typing
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
 import yaml
 
+from sibcl_fg.errors import ConfigError
+from sibcl_fg.io import atomic_write_text
+
 T = TypeVar("T")
 log = logging.getLogger(__name__)
-
-
-class ConfigError(ValueError):
-    """A config file, key or value that does not fit the typed config."""
 
 
 def _type_name(tp: Any) -> str:
@@ -263,101 +258,6 @@ def load_config(
     except ConfigError as err:
         where = f"{path}: " if path is not None else ""
         raise ConfigError(f"{where}{err}") from err
-
-
-def _umask() -> int:
-    """The process umask (read without changing it where ``/proc`` tells it)."""
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # another user's process
-        return True
-    return True
-
-
-def clean_stale_temps(path: str | Path) -> list[Path]:
-    """Remove the temporary files ``.<name>.<pid>.<random>.tmp`` beside ``path`` that a killed
-    :func:`atomic_write_file` left (their process is gone; one of the running process or of
-    another live one is kept), and ``.<name>.<random>.tmp`` of older versions; returns them."""
-    path = Path(path)
-    removed = []
-    try:
-        candidates = list(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
-    except OSError:
-        return removed
-    for tmp in candidates:
-        rest = tmp.name[len(path.name) + 2 : -len(".tmp")]
-        pid, sep, _ = rest.partition(".")
-        if sep and pid.isdigit() and (int(pid) == os.getpid() or _pid_alive(int(pid))):
-            continue
-        try:
-            tmp.unlink()
-        except OSError:
-            continue
-        log.info("removed %s (left by a killed save)", tmp)
-        removed.append(tmp)
-    return removed
-
-
-def atomic_write_file(
-    path: str | Path, write: Callable[[str], Any], clean_stale: bool = False
-) -> Path:
-    """Call ``write(tmp)`` to write a temporary file beside ``path``, then rename it over
-    ``path``. The file gets the mode the umask gives a new file (0644 under umask 022), not
-    ``tempfile``'s 0600. ``clean_stale``: first remove the temporary files of
-    killed writers of ``path`` (:func:`clean_stale_temps`). An ``OSError`` (a full disk, no
-    permission) is raised again naming ``path``; the temporary file never stays."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if clean_stale:
-        clean_stale_temps(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp",
-                               dir=path.parent)  # fmt: skip
-    try:
-        try:
-            os.fchmod(fd, 0o666 & ~_umask())
-        finally:
-            os.close(fd)
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as err:
-        Path(tmp).unlink(missing_ok=True)
-        if err.errno is None:
-            raise
-        raise OSError(err.errno, f"{err.strerror or err} (writing {path})", str(path)) from err
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def atomic_write_bytes(path: str | Path, data: bytes, clean_stale: bool = False) -> Path:
-    """Write bytes to a temporary file beside `path`, then rename it over `path`
-    (:func:`atomic_write_file`)."""
-
-    def write(tmp: str) -> None:
-        with open(tmp, "wb") as f:
-            f.write(data)
-
-    return atomic_write_file(path, write, clean_stale=clean_stale)
-
-
-def atomic_write_text(path: str | Path, text: str, clean_stale: bool = False) -> Path:
-    """Write text (UTF-8) to a temporary file beside `path`, then rename it over `path`."""
-    return atomic_write_bytes(path, text.encode("utf-8"), clean_stale=clean_stale)
 
 
 def save_config(cfg: Any, out_dir: str | Path, name: str = "config.yaml") -> Path:

@@ -249,7 +249,7 @@ def prepare_data(cfg: DemoConfig) -> tuple[Path, str, dict[str, Any]]:
     A folder is replaced only when the demo created it; any other non-empty folder whose
     ``world.json`` does not match raises ``DataError`` saying what differs."""
     from sibcl_fg.data.oxts import DataError
-    from sibcl_fg.outputs import refuse_incomplete
+    from sibcl_fg.io import refuse_incomplete
 
     root = Path(str(cfg.data))
     if root.is_dir():
@@ -361,7 +361,7 @@ def run_demo(
     ``model``: an already built SIBCL model (tests pass a small random one; default: load
     ``cfg.checkpoint`` or the bundled model)."""
     from sibcl_fg.eval import runs as R
-    from sibcl_fg.outputs import timestamped_dir, update_latest
+    from sibcl_fg.io import timestamped_dir, update_latest
     from sibcl_fg.pipeline import smooth
 
     t_all = time.perf_counter()

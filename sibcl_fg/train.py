@@ -42,8 +42,9 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from sibcl_fg.config import ConfigError, atomic_write_text, deep_merge, save_config
+from sibcl_fg.config import ConfigError, deep_merge, save_config
 from sibcl_fg.data.build import SampleConfig
+from sibcl_fg.io import atomic_write_text
 from sibcl_fg.models import ModelConfig
 
 log = logging.getLogger(__name__)
@@ -166,7 +167,7 @@ RUN_FILES = ("last.pt", "best.pt", "log.jsonl")
 def _guard_out_dir(out: Path, resume: bool, force: bool) -> list[Path]:
     """The run files already in ``out``; raises ``OutputError`` when there are some and the
     run neither resumes nor is forced (a new run would overwrite or mix with them)."""
-    from sibcl_fg.outputs import OutputError
+    from sibcl_fg.errors import OutputError
 
     found = [out / name for name in RUN_FILES if (out / name).exists()]
     if found and not resume and not force:

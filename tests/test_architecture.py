@@ -16,11 +16,12 @@ import pytest
 PACKAGE = "sibcl_fg"
 PACKAGE_DIR = Path(__file__).resolve().parents[1] / PACKAGE
 
-TOP = 4
-"""The floor of the package's top modules (pipeline, evaluate, train, cli, ...)."""
+TOP = 5
+"""The floor of the package's commands (cli, evaluate, train, demo, ... any module not in FLOORS)."""
 
 FLOORS = {
     "sibcl_fg.errors": 0,
+    "sibcl_fg.io": 0,
     "sibcl_fg.config": 0,
     "sibcl_fg.geometry": 1,
     "sibcl_fg.data": 2,
@@ -29,6 +30,10 @@ FLOORS = {
     "sibcl_fg.models": 3,
     "sibcl_fg.fusion": 3,
     "sibcl_fg.eval": 3,
+    "sibcl_fg.synth": 3,
+    "sibcl_fg.checkpoint": 4,
+    "sibcl_fg.runtime": 4,
+    "sibcl_fg.sequential": 4,
 }
 """Floor of each bottom module and sub-package (and everything inside it); any other module is
 a top module on floor ``TOP``."""
@@ -40,11 +45,9 @@ THIRD_PARTY_OWNERS = {"gtsam": "sibcl_fg.fusion", "kiss_icp": "sibcl_fg.odometry
 # refactoring empties this set: remove an entry together with the import (a stale entry fails
 # ``test_known_upward_imports_still_exist``); never add one.
 KNOWN_UPWARD = {
-    # data (2) -> outputs (4): the synthetic export marks its folder (in)complete.
-    ("sibcl_fg/data/synthetic/export.py", "sibcl_fg.outputs"),
-    # eval (3) -> evaluate (4): frame figures reuse frame_errors and sample_to.
+    # eval (3) -> evaluate (5): frame figures reuse frame_errors and sample_to.
     ("sibcl_fg/eval/frame_figures.py", "sibcl_fg.evaluate"),
-    # eval (3) -> pipeline (4): reading a smooth run uses read_frames_csv.
+    # eval (3) -> pipeline (5): reading a smooth run uses read_frames_csv.
     ("sibcl_fg/eval/runs.py", "sibcl_fg.pipeline"),
 }
 

@@ -18,8 +18,8 @@ from sibcl_fg.config import ConfigError, load_config
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.demo import DemoConfig, pick_frames, prepare_data, run_demo, world_matches
 from sibcl_fg.eval import runs as R
+from sibcl_fg.io import timestamped_dir, update_latest
 from sibcl_fg.models import ModelConfig, SIBCLModel
-from sibcl_fg.outputs import timestamped_dir, update_latest
 from sibcl_fg.solver.lm import SolverConfig
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sibcl_fg.config import atomic_write_text
 from sibcl_fg.data.oxts import DataError
+from sibcl_fg.io import atomic_write_text
 
 # Source: KITTI raw 2011_09_26, calib_cam_to_cam.txt (P_rect_02, R_rect_00, S_rect_02).
 P_RECT_02_2011_09_26 = np.array(

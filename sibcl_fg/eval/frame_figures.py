@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.config import atomic_write_bytes
+from sibcl_fg.io import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 

@@ -23,8 +23,8 @@ import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 
-from sibcl_fg.config import atomic_write_bytes
 from sibcl_fg.eval.metrics import POSITION_THRESHOLDS_M, YAW_THRESHOLDS_DEG
+from sibcl_fg.io import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 

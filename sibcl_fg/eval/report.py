@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from sibcl_fg import __version__
-from sibcl_fg.config import atomic_write_text
+from sibcl_fg.io import atomic_write_text
 
 log = logging.getLogger(__name__)
 

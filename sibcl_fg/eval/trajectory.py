@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.config import atomic_write_text
 from sibcl_fg.data.oxts import DataError
+from sibcl_fg.io import atomic_write_text
 
 log = logging.getLogger(__name__)
 

@@ -23,6 +23,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from sibcl_fg.errors import VGGWeightsError
+
 # fmt: off
 VGG_CFGS: dict[str, list[int | str]] = {
     "vgg16": [64, 64, "M", 128, 128, "M", 256, 256, 256, "M",
@@ -40,8 +42,6 @@ LIGHT_CHANNELS = (16, 32, 64, 96, 128)
 """Widths of the light encoder's five blocks (strides 1, 2, 4, 8, 16)."""
 
 
-class VGGWeightsError(ValueError):
-    """A VGG state-dict file that is missing, unreadable or does not fit the encoder."""
 
 
 def make_vgg_features(name: str) -> nn.Sequential:

@@ -131,7 +131,7 @@ def _train_cfg(root: Path, **top):
 
 
 def test_train_refuses_a_folder_holding_a_run(synth_root: Path, tmp_path: Path) -> None:
-    from sibcl_fg.outputs import OutputError
+    from sibcl_fg.errors import OutputError
     from sibcl_fg.train import train
 
     out = tmp_path / "run"

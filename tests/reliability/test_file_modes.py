@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from sibcl_fg.checkpoint import load_checkpoint, save_checkpoint
-from sibcl_fg.config import (
+from sibcl_fg.config import save_config
+from sibcl_fg.io import (
     atomic_write_bytes,
     atomic_write_file,
     atomic_write_text,
     clean_stale_temps,
-    save_config,
 )
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from sibcl_fg import cli
 from sibcl_fg.data.oxts import DataError
-from sibcl_fg.outputs import INCOMPLETE
+from sibcl_fg.io import INCOMPLETE
 
 TINY = ["--town", "rural", "--seed", "3", "--drives", "1", "--frames", "2", "--size", "60",
         "--margin", "20"]  # fmt: skip

@@ -64,12 +64,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sibcl_fg.config import atomic_write_bytes, atomic_write_text, to_dict
+from sibcl_fg.config import to_dict
 from sibcl_fg.data.calib import KittiCalib, write_kitti_calib
 from sibcl_fg.data.synthetic.oxts_sim import ImuNoise, drive_to_oxts, write_oxts_dir
 from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
 from sibcl_fg.data.synthetic.world import CLASSES, GENERATOR_VERSION, TOWN_STYLES, Cars, Town
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel
+from sibcl_fg.io import atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -608,7 +609,7 @@ def synthesize(
     from sibcl_fg.data.synthetic.scene import SceneCaster
     from sibcl_fg.data.synthetic.town import generate_town
     from sibcl_fg.data.synthetic.world import TownConfig
-    from sibcl_fg.outputs import mark_complete, mark_incomplete
+    from sibcl_fg.io import mark_complete, mark_incomplete
 
     out_root = Path(out_root)
     mark_incomplete(out_root, "sibcl-fg synth")

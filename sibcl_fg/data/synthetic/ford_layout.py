@@ -79,7 +79,6 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sibcl_fg.config import atomic_write_bytes, atomic_write_text
 from sibcl_fg.data.ford import FORD_IMAGE_SIZE, FORD_LOGS
 from sibcl_fg.data.synthetic.export import moving_cars_at, png_bytes
 from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
@@ -90,6 +89,7 @@ from sibcl_fg.geometry.geodesy import (
     pixel_to_latlon,
     poses_to_oxts_latlon,
 )
+from sibcl_fg.io import atomic_write_bytes, atomic_write_text
 
 FORD_ORIGIN = (42.30, -83.23, 180.0)
 """A Ford-like local frame origin (lat deg, lon deg, alt m): Dearborn, Michigan."""

@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.config import atomic_write_text
 from sibcl_fg.geometry.geodesy import OXTS_FIELDS, LocalFrame, poses_to_oxts_latlon
+from sibcl_fg.io import atomic_write_text
 
 GRAVITY_MPS2 = 9.81
 """Gravity used for the specific force (m/s^2)."""

@@ -34,11 +34,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from sibcl_fg.config import atomic_write_bytes, atomic_write_text
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.satmap import XyzTileMap
 from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
 from sibcl_fg.geometry.geodesy import pixel_to_latlon
+from sibcl_fg.io import atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger(__name__)
 
