@@ -25,9 +25,13 @@ gen() {
   local out=data/$2/${style}_${seed}
   [ -f "$out/world.json" ] && return 0
   rm -rf "$out.tmp"
-  nice -n 10 .venv/bin/sibcl-fg synth --town "$style" --seed "$seed" $3 --size 400 \
-    --out "$out.tmp" > "data/gen_$2_${style}_${seed}.log" 2>&1
-  mv "$out.tmp" "$out"
+  # moved into place only when synth succeeded (a killed or failed town stays *.tmp, redone next run)
+  if nice -n 10 .venv/bin/sibcl-fg synth --town "$style" --seed "$seed" $3 --size 400 \
+      --out "$out.tmp" > "data/gen_$2_${style}_${seed}.log" 2>&1; then
+    mv "$out.tmp" "$out"
+  else
+    echo "synth failed for $out, see data/gen_$2_${style}_${seed}.log" >&2; return 1
+  fi
 }
 export -f gen
 printf '%s\n' $specs | xargs -P "${JOBS:-1}" -I{} bash -c "gen {} $1 '$args'"
