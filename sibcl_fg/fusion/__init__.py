@@ -1,6 +1,7 @@
 """sibcl_fg.fusion: GTSAM fusion of odometry and satellite fixes (the only gtsam importer)."""
 
-from .config import FixConfig, FusionConfig, OdomNoiseConfig
+from .batch import BatchResult, smooth_batch, solve_batch
+from .config import FallbackConfig, FixConfig, FusionConfig, HypothesisConfig, OdomNoiseConfig
 from .noise import (
     body_to_world_cov,
     fit_cov_scale,
@@ -9,9 +10,13 @@ from .noise import (
     odom_step_covariance,
     world_to_body_cov,
 )
-from .smoother import FixDecision, OnlineSmoother, smooth_batch, smooth_online
+from .online import FixDecision, OnlineSmoother, smooth_online
 
 __all__ = [
+    "BatchResult",
+    "FallbackConfig",
+    "HypothesisConfig",
+    "solve_batch",
     "FixConfig",
     "FixDecision",
     "FusionConfig",

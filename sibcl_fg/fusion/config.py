@@ -54,10 +54,55 @@ class FixConfig:
 
 
 @dataclass
+class HypothesisConfig:
+    """Alternative fixes (the search's other strong modes) and re-localization by consensus."""
+
+    # batch: rounds of re-choosing each frame's fix among its alternatives (the one nearest the
+    # current estimate, a max-mixture solved by alternation; 0 = the first fix only)
+    max_rounds: int = 3
+    # online, once lost (fix.gate_reset_after gated fixes in a row): a fix re-localizes only
+    # when this many of the gated fixes of the last relocalize_window frames, carried forward
+    # by the odometry, agree with it (within relocalize_radius_m / relocalize_yaw_deg)
+    relocalize_min_support: int = 3
+    relocalize_window: int = 50  # frames
+    relocalize_radius_m: float = 2.0  # m
+    relocalize_yaw_deg: float = 10.0  # deg
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        check_range("max_rounds", self.max_rounds, ge=0)
+        check_range("relocalize_min_support", self.relocalize_min_support, ge=0)
+        check_range("relocalize_window", self.relocalize_window, ge=1)
+        check_range("relocalize_radius_m", self.relocalize_radius_m, gt=0)
+        check_range("relocalize_yaw_deg", self.relocalize_yaw_deg, gt=0)
+
+
+@dataclass
+class FallbackConfig:
+    """Never worse than odometry: the batch result drops every fix of a drive when too few of
+    them agree with the smoothed trajectory, and says so."""
+
+    enabled: bool = False
+    min_inliers: int = 3  # fixes agreeing with the result
+    min_inlier_fraction: float = 0.2  # of the fixes given to the batch
+    inlier_chi2: float = 16.27  # Mahalanobis^2 of fix - smoothed pose under the fix covariance
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        check_range("min_inliers", self.min_inliers, ge=0)
+        check_range("min_inlier_fraction", self.min_inlier_fraction, ge=0, le=1)
+        check_range("inlier_chi2", self.inlier_chi2, gt=0)
+
+
+@dataclass
 class FusionConfig:
     """The fusion back end: odometry noise, fix handling and iSAM2 settings."""
 
     odom: OdomNoiseConfig = field(default_factory=OdomNoiseConfig)
     fix: FixConfig = field(default_factory=FixConfig)
+    hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
+    fallback: FallbackConfig = field(default_factory=FallbackConfig)
     isam_relinearize_threshold: float = 0.01  # tangent units (m, rad), iSAM2 relinearisation
     isam_relinearize_skip: int = 1  # updates between relinearisation checks

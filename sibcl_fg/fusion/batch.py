@@ -1,0 +1,273 @@
+"""Offline fusion: Levenberg-Marquardt over a whole drive, with alternative fixes and a
+never-worse fallback to odometry.
+
+The graph is the online one (:mod:`sibcl_fg.fusion.online`): a Gaussian prior on X(0), one
+``gtsam.BetweenFactorPose2`` per odometry step (missing ones bridged at constant velocity) and
+one robust ``gtsam.PriorFactorPose2`` per fix. A frame may offer alternative fixes (the search's
+other strong modes): the smoother then solves a max-mixture by alternation: solve, give each
+frame the candidate nearest the estimate (Mahalanobis), solve again, until no frame changes
+(at most ``hypotheses.max_rounds``). At the end the fixes are checked against the result: when
+too few agree with it (``fallback``), every fix is dropped and the drive is the prior plus
+odometry, flagged in :class:`BatchResult` so that a summary can say so.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from .config import FusionConfig
+from .graph import (
+    as_array,
+    bool_array,
+    bridge_deltas,
+    check_drive,
+    check_robust,
+    fix_noise,
+    gaussian,
+    pose2,
+)
+from .noise import (
+    body_to_world_cov,
+    cv_step_covariance,
+    fix_covariance,
+    odom_step_covariance,
+    position_sigma_m,
+    step_to_factor_cov,
+    world_to_body_cov,
+)
+from .se2 import dead_reckon, wrap_rad
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BatchResult:
+    """The smoothed drive and what the smoother did with the fixes."""
+
+    poses: np.ndarray  # (N, 3) east_m, north_m, yaw_rad
+    covs: np.ndarray  # (N, 3, 3) world covariances (NaN when not computed)
+    used: np.ndarray  # (N,) bool: a fix of the frame is in the final graph
+    hypothesis: np.ndarray  # (N,) int: the candidate used (0 first fix, k alternative, -1 none)
+    inlier: np.ndarray  # (N,) bool: the chosen fix agrees with the result (fallback.inlier_chi2)
+    fallback: bool  # too few fixes agreed: all were dropped, the result is prior + odometry
+    rounds: int  # re-assignment rounds of the alternatives that changed a choice
+
+    @property
+    def n_fixes(self) -> int:
+        return int(self.used.sum())
+
+
+@dataclass
+class _Drive:
+    """The checked inputs of one batch problem."""
+
+    prior: gtsam.PriorFactorPose2
+    odometry: list[gtsam.BetweenFactorPose2]
+    cand_pose: np.ndarray  # (N, K, 3) candidates, the first fix first
+    cand_cov: np.ndarray  # (N, K, 3, 3) their floored world covariances
+    valid: np.ndarray  # (N, K) usable candidates
+    start: np.ndarray  # (N, 3) the first linearisation point
+
+
+def _odometry_factors(cfg: FusionConfig, deltas: np.ndarray, dt_s: np.ndarray) -> tuple:
+    """The between factors of the drive (missing steps bridged) and the bridged mask."""
+    filled, bridged = bridge_deltas(deltas, dt_s)
+    C_step = np.where(
+        bridged[:, None, None], cv_step_covariance(cfg.odom), odom_step_covariance(filled, cfg.odom)
+    )
+    C_factor = step_to_factor_cov(filled, C_step)
+    factors = [
+        gtsam.BetweenFactorPose2(X(k), X(k + 1), pose2(filled[k]), gaussian(C_factor[k]))
+        for k in range(len(filled))
+    ]
+    return factors, filled, bridged
+
+
+def _candidates(
+    cfg: FusionConfig,
+    fix_pose: np.ndarray,
+    fix_cov_world: np.ndarray,
+    use_fix: np.ndarray,
+    alternatives: tuple[np.ndarray, np.ndarray] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidates (N, K, 3), floored covariances (N, K, 3, 3) and the usable mask (N, K)."""
+    n = len(fix_pose)
+    poses, covs = fix_pose[:, None], fix_cov_world[:, None]
+    if alternatives is not None:
+        alt_pose = as_array("alternative poses", alternatives[0], (n, None, 3))
+        alt_cov = as_array("alternative covariances", alternatives[1], (n, alt_pose.shape[1], 3, 3))
+        poses = np.concatenate([poses, alt_pose], 1)
+        covs = np.concatenate([covs, alt_cov], 1)
+    C = fix_covariance(covs, cfg.fix)
+    valid = np.isfinite(poses).all(-1) & np.isfinite(C).all((-1, -2))
+    valid &= np.nan_to_num(position_sigma_m(C), nan=np.inf) <= cfg.fix.max_sigma_m
+    valid &= use_fix[:, None]
+    return poses, np.where(valid[..., None, None], C, np.eye(3)), valid
+
+
+def _graph(cfg: FusionConfig, drive: _Drive, choice: np.ndarray) -> gtsam.NonlinearFactorGraph:
+    """Prior, odometry and the chosen fix of every frame (``choice`` -1: none)."""
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(drive.prior)
+    for factor in drive.odometry:
+        graph.add(factor)
+    for k in np.flatnonzero(choice >= 0):
+        T, C = drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]]
+        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix)
+        graph.add(gtsam.PriorFactorPose2(X(int(k)), pose2(T), noise))
+    return graph
+
+
+def _optimise(
+    graph: gtsam.NonlinearFactorGraph, start: np.ndarray
+) -> tuple[np.ndarray, gtsam.Values]:
+    values = gtsam.Values()
+    for k, T in enumerate(start):
+        values.insert(X(k), pose2(T))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    poses = np.asarray(gtsam.utilities.extractPose2(result), dtype=float).reshape(len(start), 3)
+    return poses, result
+
+
+def _mahalanobis2(drive: _Drive, poses: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distance (N, K) of every candidate to the estimate (inf: unusable)."""
+    r = drive.cand_pose - poses[:, None]
+    r[..., 2] = wrap_rad(r[..., 2])
+    m2 = np.einsum("nki,nki->nk", r, np.linalg.solve(drive.cand_cov, r[..., None])[..., 0])
+    return np.where(drive.valid, m2, np.inf)
+
+
+def _nearest(drive: _Drive, poses: np.ndarray) -> np.ndarray:
+    """Each frame's candidate nearest the estimate (-1 where none is usable)."""
+    m2 = _mahalanobis2(drive, poses)
+    return np.where(drive.valid.any(1), np.argmin(m2, 1), -1)
+
+
+def _agreeing(
+    cfg: FusionConfig, drive: _Drive, choice: np.ndarray, poses: np.ndarray
+) -> np.ndarray:
+    """The frames whose chosen fix agrees with the estimate (N,) bool."""
+    m2 = _mahalanobis2(drive, poses)
+    chosen = np.take_along_axis(m2, np.maximum(choice, 0)[:, None], 1)[:, 0]
+    return (choice >= 0) & (chosen <= cfg.fallback.inlier_chi2)
+
+
+def _too_few_agree(cfg: FusionConfig, n_used: int, n_inliers: int) -> bool:
+    fb = cfg.fallback
+    if not fb.enabled or n_used == 0:
+        return False
+    return n_inliers < fb.min_inliers or n_inliers < fb.min_inlier_fraction * n_used
+
+
+def _prepare(
+    cfg: FusionConfig,
+    prior_pose: np.ndarray,
+    prior_cov_world: np.ndarray,
+    deltas: np.ndarray,
+    dt_s: np.ndarray,
+    fix_pose: np.ndarray,
+    fix_cov_world: np.ndarray,
+    use_fix: np.ndarray,
+    initial: np.ndarray | None,
+    alternatives: tuple[np.ndarray, np.ndarray] | None,
+) -> _Drive:
+    check_robust(cfg.fix)
+    T_prior, C_prior, deltas, dt_s, fix_pose, fix_cov_world = check_drive(
+        prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world
+    )
+    n = len(fix_pose)
+    use_fix = bool_array("use_fix", use_fix, n)
+    odometry, filled, bridged = _odometry_factors(cfg, deltas, dt_s)
+    prior = gtsam.PriorFactorPose2(
+        X(0), pose2(T_prior), gaussian(world_to_body_cov(C_prior, T_prior[2]))
+    )
+    cand_pose, cand_cov, valid = _candidates(cfg, fix_pose, fix_cov_world, use_fix, alternatives)
+    start = (
+        dead_reckon(T_prior, filled) if initial is None else as_array("initial", initial, (n, 3))
+    )
+    log.debug("batch: %d frames, %d bridged steps", n, int(bridged.sum()))
+    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start)
+
+
+def solve_batch(
+    cfg: FusionConfig,
+    prior_pose: np.ndarray,
+    prior_cov_world: np.ndarray,
+    deltas: np.ndarray,
+    dt_s: np.ndarray,
+    fix_pose: np.ndarray,
+    fix_cov_world: np.ndarray,
+    use_fix: np.ndarray,
+    initial: np.ndarray | None = None,
+    compute_covariance: bool = True,
+    alternatives: tuple[np.ndarray, np.ndarray] | None = None,
+) -> BatchResult:
+    """Offline smoothing of a whole drive of N frames with Levenberg-Marquardt.
+
+    ``deltas`` (N-1, 3) are odometry steps (NaN rows = missing, bridged like online),
+    ``dt_s`` (N-1,) their durations, ``fix_pose`` (N, 3) fixes (NaN rows = none),
+    ``fix_cov_world`` (N, 3, 3) their solver covariances, ``use_fix`` (N,) which frames' fixes
+    to add (e.g. the online decisions); fixes whose floored covariance is not finite or exceeds
+    ``max_sigma_m`` are left out as online. ``alternatives``: other candidates of each frame,
+    poses (N, K, 3) and covariances (N, K, 3, 3) (NaN = none), chosen by alternation. LM starts
+    from ``initial`` (N, 3) or dead reckoning from the prior. Covariances come from
+    gtsam.Marginals (NaN when ``compute_covariance`` is False).
+    """
+    drive = _prepare(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
+                     use_fix, initial, alternatives)  # fmt: skip
+    n = len(drive.start)
+    # the first usable candidate (the fix itself unless it is unusable)
+    choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
+    graph = _graph(cfg, drive, choice)
+    poses, result = _optimise(graph, drive.start)
+    rounds = 0
+    while drive.cand_pose.shape[1] > 1 and rounds < cfg.hypotheses.max_rounds:
+        new = _nearest(drive, poses)
+        if np.array_equal(new, choice):
+            break
+        choice, rounds = new, rounds + 1
+        graph = _graph(cfg, drive, choice)
+        poses, result = _optimise(graph, poses)
+    inlier = _agreeing(cfg, drive, choice, poses)
+    n_used = int((choice >= 0).sum())
+    fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))
+    if fallback:
+        log.warning("batch: only %d of %d fixes agree with the result: odometry only",
+                    int(inlier.sum()), n_used)  # fmt: skip
+        choice = np.full(n, -1)
+        graph = _graph(cfg, drive, choice)
+        poses, result = _optimise(graph, drive.start)
+    log.info("batch: %d frames, %d fixes, %d re-assignment rounds%s", n, int((choice >= 0).sum()),
+             rounds, ", fallback to odometry" if fallback else "")  # fmt: skip
+    covs = np.full((n, 3, 3), np.nan)
+    if compute_covariance:
+        marginals = gtsam.Marginals(graph, result)
+        C_body = np.stack([marginals.marginalCovariance(X(k)) for k in range(n)])
+        covs = body_to_world_cov(C_body, poses[:, 2])
+    return BatchResult(poses, covs, choice >= 0, choice, inlier, fallback, rounds)
+
+
+def smooth_batch(
+    cfg: FusionConfig,
+    prior_pose: np.ndarray,
+    prior_cov_world: np.ndarray,
+    deltas: np.ndarray,
+    dt_s: np.ndarray,
+    fix_pose: np.ndarray,
+    fix_cov_world: np.ndarray,
+    use_fix: np.ndarray,
+    initial: np.ndarray | None = None,
+    compute_covariance: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_batch` without alternatives; returns poses (N, 3) and world covariances
+    (N, 3, 3)."""
+    res = solve_batch(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
+                      use_fix, initial, compute_covariance)  # fmt: skip
+    return res.poses, res.covs

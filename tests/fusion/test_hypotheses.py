@@ -1,0 +1,122 @@
+"""Alternative fixes (max-mixture by alternation), re-localization by consensus, and the
+never-worse fallback to odometry, on simulated drives."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sibcl_fg.config import ConfigError, from_dict
+from sibcl_fg.fusion import FusionConfig, OnlineSmoother, smooth_online, solve_batch
+from sibcl_fg.fusion.se2 import dead_reckon
+from sibcl_fg.fusion.simulate import (
+    FixErrorModel,
+    OdomDriftModel,
+    curvy_path,
+    draw_fixes,
+    drift_odometry,
+    position_errors_m,
+)
+
+DT_S = 0.1
+PRIOR_COV = np.diag([1.0, 1.0, math.radians(5.0) ** 2])
+N = 300
+
+
+def _drive(seed: int):
+    rng = np.random.default_rng(seed)
+    T_gt = curvy_path(N, DT_S, speed_mps=8.0, seed=seed)
+    odom = drift_odometry(T_gt, OdomDriftModel(scale_error=0.01, yaw_bias_deg_per_m=0.01), rng)
+    fix, cov, _ = draw_fixes(T_gt, FixErrorModel(0.3, 0.3, 1.0), rng)
+    return rng, T_gt, odom, fix, cov
+
+
+def _swap_half(rng, fix, cov):
+    """An aliased stretch: on frames 90-240 the first fix is a repeated block 10 m away, the
+    same offset all along (so the wrong fixes agree with each other), and the right fix is the
+    alternative; elsewhere the alternative is that wrong one."""
+    n = len(fix)
+    wrong = fix.copy()
+    wrong[:, :2] += np.array([8.0, 6.0])
+    swapped = (np.arange(n) >= 90) & (np.arange(n) < 240)
+    first = np.where(swapped[:, None], wrong, fix)
+    alt = np.where(swapped[:, None], fix, wrong)[:, None]
+    return first, alt, np.broadcast_to(cov[:, None], (n, 1, 3, 3)).copy(), swapped
+
+
+def test_batch_chooses_the_alternative_that_fits_the_odometry():
+    rng, T_gt, odom, fix, cov = _drive(4)
+    first, alt, alt_cov, swapped = _swap_half(rng, fix, cov)
+    cfg = FusionConfig()
+    use = np.ones(N, bool)
+    args = (cfg, T_gt[0], PRIOR_COV, odom, np.full(N - 1, DT_S), first, cov, use)
+    without = solve_batch(*args)
+    res = solve_batch(*args, alternatives=(alt, alt_cov))
+    # the right candidate wherever one is offered: the alternative on the swapped frames
+    assert res.rounds >= 1 and not res.fallback
+    assert np.mean(res.hypothesis == swapped.astype(int)) > 0.97
+    err = position_errors_m(res.poses, T_gt)
+    err0 = position_errors_m(without.poses, T_gt)
+    assert np.median(err) < 0.2 < np.median(err0)
+    # max_rounds 0: the first fixes only, as without alternatives
+    cfg0 = from_dict(FusionConfig, {"hypotheses": {"max_rounds": 0}})
+    res0 = solve_batch(cfg0, *args[1:], alternatives=(alt, alt_cov))
+    np.testing.assert_allclose(res0.poses, without.poses, atol=1e-9)
+
+
+def test_online_uses_the_candidate_nearest_the_prediction():
+    cfg = FusionConfig()
+    sm = OnlineSmoother(cfg, np.zeros(3), np.diag([0.04, 0.04, 1e-3]))
+    cov = np.diag([0.09, 0.09, 1e-3])
+    far = np.array([12.0, 3.0, 0.0])
+    dec = sm.correct(far, cov, alternatives=(np.array([[0.1, -0.1, 0.0]]), cov[None]))
+    assert dec.used and dec.hypothesis == 1
+    assert np.hypot(*sm.estimate()[0][:2]) < 0.2
+
+
+def test_relocalization_needs_fixes_that_agree():
+    # confidently wrong start; fixes are random (no two agree): the estimate stays gated
+    # instead of jumping to one of them; consistent fixes do re-localize it
+    rng, T_gt, odom, fix, cov = _drive(5)
+    cfg = from_dict(FusionConfig, {"fix": {"gate_reset_after": 20}})
+    start = T_gt[0] + np.array([15.0, 0.0, 0.0])
+    C0 = np.diag([0.04, 0.04, 1e-4])
+    junk = T_gt.copy()
+    junk[:, :2] += rng.uniform(-40, 40, (N, 2))
+    failed = np.zeros(N, bool)
+    _, _, dec = smooth_online(cfg, start, C0, odom, np.full(N - 1, DT_S), junk, cov, failed)
+    assert sum(d.used for d in dec) <= 3  # at most a chance agreement
+    est, _, dec = smooth_online(cfg, start, C0, odom, np.full(N - 1, DT_S), fix, cov, failed)
+    assert dec[20].used and np.median(position_errors_m(est[60:], T_gt[60:])) < 0.5
+    # support 0 is the old rule: the first fix after the run re-localizes
+    cfg0 = from_dict(FusionConfig, {"fix": {"gate_reset_after": 20},
+                                    "hypotheses": {"relocalize_min_support": 0}})  # fmt: skip
+    _, _, dec0 = smooth_online(cfg0, start, C0, odom, np.full(N - 1, DT_S), junk, cov, failed)
+    assert dec0[20].used
+
+
+def test_fallback_to_odometry_when_fixes_disagree():
+    rng, T_gt, odom, fix, cov = _drive(6)
+    cfg = from_dict(FusionConfig, {"fallback": {"enabled": True}})
+    dt = np.full(N - 1, DT_S)
+    use = np.ones(N, bool)
+    junk = T_gt.copy()
+    junk[:, :2] += rng.uniform(-30, 30, (N, 2))
+    res = solve_batch(cfg, T_gt[0], PRIOR_COV, odom, dt, junk, cov, use)
+    assert res.fallback and res.n_fixes == 0
+    np.testing.assert_allclose(res.poses, dead_reckon(T_gt[0], odom), atol=1e-6)
+    good = solve_batch(cfg, T_gt[0], PRIOR_COV, odom, dt, fix, cov, use)
+    assert not good.fallback and good.inlier.mean() > 0.95
+    assert np.median(position_errors_m(good.poses, T_gt)) < 0.2
+
+
+@pytest.mark.parametrize(
+    "section, key, value",
+    [("hypotheses", "max_rounds", -1), ("hypotheses", "relocalize_radius_m", 0.0),
+     ("fallback", "min_inlier_fraction", 1.5), ("fallback", "inlier_chi2", -1.0)],
+)  # fmt: skip
+def test_bad_settings_name_their_key(section, key, value):
+    with pytest.raises(ConfigError, match=f"{section}.{key}"):
+        from_dict(FusionConfig, {section: {key: value}})
