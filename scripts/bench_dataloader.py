@@ -71,7 +71,7 @@ def main() -> None:
     tmp = grid_tmp = None
     root = args.data
     if root is None:
-        from sibcl_fg.data.synthetic.export import synthesize
+        from sibcl_fg.synth.export import synthesize
 
         tmp = tempfile.TemporaryDirectory(prefix="bench_dataloader_")
         root = Path(tmp.name) / "world"
@@ -110,7 +110,7 @@ def main() -> None:
         layout_root = root
         if layout == "grid" and not (root / "satmap_18").is_dir():
             # a synthetic world: write its satellite as SIBCL grid tiles next to it
-            from sibcl_fg.data.synthetic.sibcl_layout import write_sibcl_grid
+            from sibcl_fg.synth.sibcl_layout import write_sibcl_grid
 
             if grid_tmp is None:
                 grid_tmp = tempfile.TemporaryDirectory(prefix="bench_dataloader_grid_")

@@ -15,13 +15,13 @@ import time
 import numpy as np
 
 from sibcl_fg.data.calib import KittiCalib
-from sibcl_fg.data.synthetic.drives import DriveConfig, generate_drives
-from sibcl_fg.data.synthetic.export import moving_cars_at
-from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, simulate_scan
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.town import generate_town
-from sibcl_fg.data.synthetic.world import TOWN_STYLES, TownConfig
 from sibcl_fg.odometry.kiss import KissOdometry
+from sibcl_fg.synth.drives import DriveConfig, generate_drives
+from sibcl_fg.synth.export import moving_cars_at
+from sibcl_fg.synth.lidar_sim import LidarConfig, simulate_scan
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.town import generate_town
+from sibcl_fg.synth.world import TOWN_STYLES, TownConfig
 
 
 def relative_translation_error(T_gt: np.ndarray, T_est: np.ndarray, seg_m: float) -> float:

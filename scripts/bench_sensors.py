@@ -2,7 +2,7 @@
 
     python scripts/bench_sensors.py [--style suburb] [--size 500] [--frames 5] [--pictures DIR]
 
-Uses `generate_town` of `sibcl_fg/data/synthetic/town.py` when it exists, else falls back to
+Uses `generate_town` of `sibcl_fg/synth/town.py` when it exists, else falls back to
 `tiny_town(size_m=SIZE)` (a 500 m terrain with one crossing and few objects) and says so in the
 JSON (`"town": "tiny_town fallback ..."`). `--pictures DIR` also writes `cam.png` (the first
 camera frame) and `lidar_bev.png` (a bird's-eye view of the first scan, 0.1 m per pixel,
@@ -22,18 +22,18 @@ import cv2
 import numpy as np
 
 from sibcl_fg.data.calib import IMU_HEIGHT_M, KittiCalib
-from sibcl_fg.data.synthetic.camera_sim import render_camera
-from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, simulate_scan
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
-from sibcl_fg.data.synthetic.world import TownConfig
+from sibcl_fg.synth.camera_sim import render_camera
+from sibcl_fg.synth.lidar_sim import LidarConfig, simulate_scan
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.tiny import tiny_town
+from sibcl_fg.synth.world import TownConfig
 
 
 def make_town(style: str, size: float, seed: int):
     """(town, description): the procedural generator's town, or the tiny_town fallback."""
     fallback = f"tiny_town fallback (size {size:g} m)"
     try:
-        from sibcl_fg.data.synthetic.town import generate_town  # the procedural generator
+        from sibcl_fg.synth.town import generate_town  # the procedural generator
     except ImportError as e:
         return tiny_town(size_m=size), f"{fallback}: {e}"
     try:

@@ -31,9 +31,10 @@ def main() -> None:
     args = ap.parse_args()
 
     from sibcl_fg.data.calib import KittiCalib
-    from sibcl_fg.data.synthetic.camera_sim import render_camera
-    from sibcl_fg.data.synthetic.drives import DriveConfig, generate_drives
-    from sibcl_fg.data.synthetic.export import (
+    from sibcl_fg.geometry.geodesy import LocalFrame
+    from sibcl_fg.synth.camera_sim import render_camera
+    from sibcl_fg.synth.drives import DriveConfig, generate_drives
+    from sibcl_fg.synth.export import (
         ExportOptions,
         export_town,
         moving_cars_at,
@@ -41,13 +42,12 @@ def main() -> None:
         truth_alt0,
         write_tiles,
     )
-    from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, simulate_scan
-    from sibcl_fg.data.synthetic.oxts_sim import ImuNoise, drive_to_oxts
-    from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
-    from sibcl_fg.data.synthetic.scene import SceneCaster
-    from sibcl_fg.data.synthetic.town import generate_town
-    from sibcl_fg.data.synthetic.world import TownConfig
-    from sibcl_fg.geometry.geodesy import LocalFrame
+    from sibcl_fg.synth.lidar_sim import LidarConfig, simulate_scan
+    from sibcl_fg.synth.oxts_sim import ImuNoise, drive_to_oxts
+    from sibcl_fg.synth.satellite_sim import SatelliteConfig, render_satellite
+    from sibcl_fg.synth.scene import SceneCaster
+    from sibcl_fg.synth.town import generate_town
+    from sibcl_fg.synth.world import TownConfig
 
     res: dict = {"style": args.style, "seed": args.seed, "size_m": args.size,
                  "cpu_count": os.cpu_count()}  # fmt: skip

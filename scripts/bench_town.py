@@ -24,8 +24,8 @@ def main() -> None:
         os.environ.setdefault(var, str(args.threads))
     import cv2
 
-    from sibcl_fg.data.synthetic.town import generate_town, town_summary
-    from sibcl_fg.data.synthetic.world import TownConfig
+    from sibcl_fg.synth.town import generate_town, town_summary
+    from sibcl_fg.synth.world import TownConfig
 
     cv2.setNumThreads(args.threads)
     out: dict[str, object] = {}

@@ -48,7 +48,7 @@ VAL_TOWNS = [("suburb", 201), ("downtown", 202), ("rural", 203)]
 def _generate(job: tuple[str, int, int, int, float, str, float | None]) -> str:
     """Generate one town into ``out`` (via ``out.tmp``, renamed when complete)."""
     style, seed, drives, frames, size, out, margin = job
-    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.synth.export import synthesize
 
     dest = Path(out)
     if (dest / "world.json").is_file() and not (dest / "INCOMPLETE").exists():

@@ -199,8 +199,8 @@ def synth(
     """
     from tqdm import tqdm
 
-    from sibcl_fg.data.synthetic.export import synthesize
-    from sibcl_fg.data.synthetic.world import TOWN_STYLES
+    from sibcl_fg.synth.export import synthesize
+    from sibcl_fg.synth.world import TOWN_STYLES
 
     for style in (town, test_town):
         if style is not None and style not in TOWN_STYLES:

@@ -124,8 +124,8 @@ def world_differences(root: str | Path, cfg: DemoConfig) -> list[str]:
     """How ``root/world.json`` differs from the world the config asks for (this generator's
     version, style, seed, one drive, size, no test town or margin, at least ``start + frames``
     frames), one ``"<what> <found> (wanted <wanted>)"`` item each; empty when it matches."""
-    from sibcl_fg.data.synthetic.export import EXPORT_VERSION
-    from sibcl_fg.data.synthetic.world import GENERATOR_VERSION
+    from sibcl_fg.synth.export import EXPORT_VERSION
+    from sibcl_fg.synth.world import GENERATOR_VERSION
 
     doc = _read_world(Path(root))
     if doc is None:
@@ -214,7 +214,7 @@ def generate_world(cfg: DemoConfig, root: Path) -> dict[str, Any]:
     :data:`DEMO_MARKER`) is replaced; anything else raises ``DataError`` before any work."""
     from tqdm import tqdm
 
-    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.synth.export import synthesize
 
     root = Path(root)
     tmp = root.with_name(f".{root.name}.tmp")

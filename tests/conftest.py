@@ -1,6 +1,6 @@
 """Shared fixtures of the dataset tests: one small synthetic world, generated once a session.
 
-``synth_root``: a world written by :func:`sibcl_fg.data.synthetic.export.synthesize` (the
+``synth_root``: a world written by :func:`sibcl_fg.synth.export.synthesize` (the
 ``sibcl-fg synth`` pipeline) with :data:`SYNTH_ARGS`: a small suburb (train drive 1, test1
 drive 2) and a rural test town (test2), 5 frames a drive, in the KITTI raw / KITTI-CVL / XYZ
 tile layouts (``world.json`` describes it). Treat it as read-only: it is shared by all dataset
@@ -10,7 +10,7 @@ was made with other arguments).
 
 ``sibcl_grid_root``: the same world's satellite as SIBCL grid tiles (``satmap_18/``,
 ``raw_data/kitti_split/``, ``raw_data/<date>`` symlinked to the world's drives), written by
-:func:`sibcl_fg.data.synthetic.sibcl_layout.write_sibcl_grid`.
+:func:`sibcl_fg.synth.sibcl_layout.write_sibcl_grid`.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def _matches(root: Path) -> bool:
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Root of the shared small synthetic world (read-only)."""
-    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.synth.export import synthesize
 
     cached = os.environ.get("SIBCL_FG_TEST_WORLD")
     root = Path(cached) if cached else tmp_path_factory.mktemp("synth_world")
@@ -70,7 +70,7 @@ def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def sibcl_grid_root(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The shared world in SIBCL's layout: ``satmap_18/`` grid tiles, ``raw_data/kitti_split``
     and ``raw_data/<date>`` linked to the world's drives (read-only)."""
-    from sibcl_fg.data.synthetic.sibcl_layout import write_sibcl_grid
+    from sibcl_fg.synth.sibcl_layout import write_sibcl_grid
 
     out = tmp_path_factory.mktemp("sibcl_grid")
     write_sibcl_grid(synth_root, out, link_raw_from=synth_root)
@@ -87,9 +87,9 @@ def synth_world(synth_root: Path) -> dict:
 def synth_town(synth_world: dict):
     """``(town, frame)``: the main town regenerated from ``world.json`` (the generator is
     deterministic; ~0.3 s) and its local ENU frame (``LocalFrame`` at the town origin)."""
-    from sibcl_fg.data.synthetic.town import generate_town
-    from sibcl_fg.data.synthetic.world import TownConfig
     from sibcl_fg.geometry.geodesy import LocalFrame
+    from sibcl_fg.synth.town import generate_town
+    from sibcl_fg.synth.world import TownConfig
 
     main = next(t for t in synth_world["towns"] if t["role"] == "main")
     town = generate_town(TownConfig(**main["config"]))

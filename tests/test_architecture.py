@@ -173,7 +173,8 @@ def test_package_root_imports_nothing_internal():
 def test_floors():
     assert floor_of("sibcl_fg.errors") == floor_of("sibcl_fg.config") == 0
     assert floor_of("sibcl_fg.geometry.pose") == 1
-    assert floor_of("sibcl_fg.data.synthetic.town") == 2
+    assert floor_of("sibcl_fg.data.kitti") == 2
+    assert floor_of("sibcl_fg.synth.town") == 3
     assert floor_of("sibcl_fg.fusion.config") == 3  # not sibcl_fg.config
     assert floor_of("sibcl_fg.configuration") == TOP  # prefixes match whole name parts
     assert floor_of("sibcl_fg.pipeline") == floor_of("sibcl_fg.cli") == TOP
@@ -184,7 +185,7 @@ def test_floors():
     [
         ("sibcl_fg.geometry.camera", False, "from .pose import Pose", "sibcl_fg.geometry.pose"),
         ("sibcl_fg.geometry", True, "from .pose import Pose", "sibcl_fg.geometry.pose"),
-        ("sibcl_fg.data.synthetic.town", False, "from ..oxts import X", "sibcl_fg.data.oxts"),
+        ("sibcl_fg.synth.town", False, "from ..data.oxts import X", "sibcl_fg.data.oxts"),
         ("sibcl_fg.data.kitti", False, "from . import calib", "sibcl_fg.data.calib"),
         ("sibcl_fg.data.kitti", False, "from sibcl_fg import outputs", "sibcl_fg.outputs"),
         ("sibcl_fg.data.kitti", False, "import sibcl_fg.models.vgg as v", "sibcl_fg.models.vgg"),

@@ -215,8 +215,8 @@ def test_print_rows_prints_every_method(demo_run: dict) -> None:
 
 # --------------------------------------------------------------------------- data and outputs
 def _fake_world(root: Path, **command) -> None:
-    from sibcl_fg.data.synthetic.export import EXPORT_VERSION
-    from sibcl_fg.data.synthetic.world import GENERATOR_VERSION
+    from sibcl_fg.synth.export import EXPORT_VERSION
+    from sibcl_fg.synth.world import GENERATOR_VERSION
 
     cmd = {"style": "suburb", "seed": 301, "drives": 1, "frames": 300, "size_m": 400.0,
            "test_style": None, "margin_m": None, **command}  # fmt: skip

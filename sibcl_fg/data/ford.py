@@ -16,7 +16,7 @@ scripts unpack it)::
     <log>/info_files/groundview_satellite_pair.npy                (N,) satellite index
     <log>/Satellite_Images_18/satellite_<k>_lat_<lat>_long_<lon>_zoom_18_size_640x640_scale_2.png
 
-Conventions (``sibcl_fg.data.synthetic.ford_layout`` writes a fixture in exactly these):
+Conventions (``sibcl_fg.synth.ford_layout`` writes a fixture in exactly these):
 
 * Body frame x forward, y right, z down; its attitude is ``R_body2ned = Rz(heading)
   Ry(pitch) Rx(roll)`` (NED: x north, y east, z down; heading clockwise from north). SIBCL

@@ -1,1 +1,1 @@
-"""sibcl_fg.data.synthetic: see the module docstrings."""
+"""sibcl_fg.synth: see the module docstrings."""

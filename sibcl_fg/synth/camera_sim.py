@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from sibcl_fg.data.synthetic.materials import CAMERA_APPEARANCE, Appearance, albedo, fbm
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.world import Cars, Town
+from sibcl_fg.synth.materials import CAMERA_APPEARANCE, Appearance, albedo, fbm
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.world import Cars, Town
 
 SUN_RGB = np.array([1.0, 0.96, 0.88], np.float32)  # direct sun irradiance (relative)
 AMBIENT_RGB = np.array([0.30, 0.34, 0.42], np.float32)  # sky light on an upward surface

@@ -31,14 +31,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sibcl_fg.data.calib import IMU_HEIGHT_M
-from sibcl_fg.data.synthetic.town import (
+from sibcl_fg.synth.town import (
     _arc,
     _at,
     edge_clearances_m,
     lane_polyline,
     node_degrees,
 )
-from sibcl_fg.data.synthetic.world import TOWN_STYLES, Town
+from sibcl_fg.synth.world import TOWN_STYLES, Town
 
 WHEELBASE_M = 2.7  # m
 TRACK_M = 1.6  # m

@@ -66,11 +66,11 @@ import numpy as np
 
 from sibcl_fg.config import to_dict
 from sibcl_fg.data.calib import KittiCalib, write_kitti_calib
-from sibcl_fg.data.synthetic.oxts_sim import ImuNoise, drive_to_oxts, write_oxts_dir
-from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
-from sibcl_fg.data.synthetic.world import CLASSES, GENERATOR_VERSION, TOWN_STYLES, Cars, Town
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel
 from sibcl_fg.io import atomic_write_bytes, atomic_write_text
+from sibcl_fg.synth.oxts_sim import ImuNoise, drive_to_oxts, write_oxts_dir
+from sibcl_fg.synth.satellite_sim import SatMosaic
+from sibcl_fg.synth.world import CLASSES, GENERATOR_VERSION, TOWN_STYLES, Cars, Town
 
 log = logging.getLogger(__name__)
 
@@ -346,9 +346,9 @@ def export_town(
     ``truth_alt0_m`` defaults to :func:`truth_alt0` of ``sat`` (pass one value for all towns
     of an export that share the tile folders). ``progress(n)`` is called after each frame.
     """
-    from sibcl_fg.data.synthetic.camera_sim import render_camera
-    from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, simulate_scan
-    from sibcl_fg.data.synthetic.scene import SceneCaster
+    from sibcl_fg.synth.camera_sim import render_camera
+    from sibcl_fg.synth.lidar_sim import LidarConfig, simulate_scan
+    from sibcl_fg.synth.scene import SceneCaster
 
     out_root = Path(out_root)
     opts = options or ExportOptions()
@@ -525,7 +525,7 @@ def write_world(
     if len(alt0s) > 1:
         raise ValueError(f"towns of one export must share truth_alt0_m, got {sorted(alt0s)}")
     doc = {
-        "generator": "sibcl_fg.data.synthetic",
+        "generator": "sibcl_fg.synth",
         "generator_version": GENERATOR_VERSION,
         "export_version": EXPORT_VERSION,
         "package_version": __version__,
@@ -603,13 +603,13 @@ def synthesize(
     """
     from dataclasses import replace
 
-    from sibcl_fg.data.synthetic.drives import DriveConfig, generate_drives
-    from sibcl_fg.data.synthetic.lidar_sim import LidarConfig
-    from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
-    from sibcl_fg.data.synthetic.scene import SceneCaster
-    from sibcl_fg.data.synthetic.town import generate_town
-    from sibcl_fg.data.synthetic.world import TownConfig
     from sibcl_fg.io import mark_complete, mark_incomplete
+    from sibcl_fg.synth.drives import DriveConfig, generate_drives
+    from sibcl_fg.synth.lidar_sim import LidarConfig
+    from sibcl_fg.synth.satellite_sim import SatelliteConfig, render_satellite
+    from sibcl_fg.synth.scene import SceneCaster
+    from sibcl_fg.synth.town import generate_town
+    from sibcl_fg.synth.world import TownConfig
 
     out_root = Path(out_root)
     mark_incomplete(out_root, "sibcl-fg synth")

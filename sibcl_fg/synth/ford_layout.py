@@ -80,9 +80,6 @@ import numpy as np
 import yaml
 
 from sibcl_fg.data.ford import FORD_IMAGE_SIZE, FORD_LOGS
-from sibcl_fg.data.synthetic.export import moving_cars_at, png_bytes
-from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
-from sibcl_fg.data.synthetic.world import Town
 from sibcl_fg.geometry.geodesy import (
     LocalFrame,
     latlon_to_pixel,
@@ -90,6 +87,9 @@ from sibcl_fg.geometry.geodesy import (
     poses_to_oxts_latlon,
 )
 from sibcl_fg.io import atomic_write_bytes, atomic_write_text
+from sibcl_fg.synth.export import moving_cars_at, png_bytes
+from sibcl_fg.synth.satellite_sim import SatMosaic
+from sibcl_fg.synth.world import Town
 
 FORD_ORIGIN = (42.30, -83.23, 180.0)
 """A Ford-like local frame origin (lat deg, lon deg, alt m): Dearborn, Michigan."""
@@ -358,8 +358,8 @@ def write_ford_fixture(
     docstring for the layout and its conventions. An existing ``<out_root>/<log>`` folder is
     an error (stale files would mix in) unless ``overwrite``, which deletes it first.
     """
-    from sibcl_fg.data.synthetic.camera_sim import render_camera
-    from sibcl_fg.data.synthetic.scene import SceneCaster
+    from sibcl_fg.synth.camera_sim import render_camera
+    from sibcl_fg.synth.scene import SceneCaster
 
     opts = options or FordFixtureOptions()
     if (sat.zoom, sat.scale) != (SAT_ZOOM, SAT_SCALE):
@@ -507,7 +507,7 @@ def write_ford_fixture(
         frame=frame,
     )
     doc = {
-        "generator": "sibcl_fg.data.synthetic.ford_layout",
+        "generator": "sibcl_fg.synth.ford_layout",
         "log_id": opts.log_id,
         "local_frame": {"lat0_deg": frame.lat0, "lon0_deg": frame.lon0, "alt0_m": frame.alt0},
         "names": names,

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sibcl_fg.data.synthetic.materials import reflectance
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.world import Cars, Town
+from sibcl_fg.synth.materials import reflectance
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.world import Cars, Town
 
 
 @dataclass

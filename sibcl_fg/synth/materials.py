@@ -15,8 +15,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sibcl_fg.data.synthetic.scene import PARTS, Hits
-from sibcl_fg.data.synthetic.world import CLASSES, Town
+from sibcl_fg.synth.scene import PARTS, Hits
+from sibcl_fg.synth.world import CLASSES, Town
 
 
 def _rgb(*v: float) -> np.ndarray:

@@ -19,7 +19,7 @@ Two renderings come from the same downward rays:
   ``misregistration_m = (de, dn)`` the image content appears ``de`` m east and ``dn`` m north
   of where its georeference puts it.
 * the truth rasters: the *drive's* world (parked cars included) with no domain gap and no
-  misregistration: ``class_id`` (uint8, :data:`~sibcl_fg.data.synthetic.world.CLASSES`) and
+  misregistration: ``class_id`` (uint8, :data:`~sibcl_fg.synth.world.CLASSES`) and
   ``alt_m``, the top-surface altitude in the OXTS ``alt`` frame (local z + ``frame.alt0``).
   Poles and sign plates, thinner than a pixel, are written into every pixel they touch, so
   that no surface of the world lies above the truth's top surface.
@@ -36,10 +36,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sibcl_fg.data.synthetic.materials import SATELLITE_APPEARANCE, albedo
-from sibcl_fg.data.synthetic.scene import SIGN_SIZE_M, SIGN_THICKNESS_M, Hits, SceneCaster
-from sibcl_fg.data.synthetic.world import CLASSES, Town
 from sibcl_fg.geometry.geodesy import TILE_SIZE, LocalFrame, pixel_to_latlon
+from sibcl_fg.synth.materials import SATELLITE_APPEARANCE, albedo
+from sibcl_fg.synth.scene import SIGN_SIZE_M, SIGN_THICKNESS_M, Hits, SceneCaster
+from sibcl_fg.synth.world import CLASSES, Town
 
 VOID_GREY = 0.45
 """Linear grey shown where the satellite sees nothing of the town."""

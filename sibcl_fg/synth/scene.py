@@ -1,6 +1,6 @@
 """One ray caster for every sensor of the synthetic world (camera, LiDAR, satellite).
 
-`SceneCaster(town)` turns a :class:`~sibcl_fg.data.synthetic.world.Town` into triangle meshes
+`SceneCaster(town)` turns a :class:`~sibcl_fg.synth.world.Town` into triangle meshes
 and an Embree (embreex) BVH:
 
 - terrain: an indexed grid mesh through the `town.terrain` samples (cell centres), padded to
@@ -32,7 +32,7 @@ import numpy as np
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
 
-from sibcl_fg.data.synthetic.world import CLASSES, Cars, Town
+from sibcl_fg.synth.world import CLASSES, Cars, Town
 
 # Part ids of `Hits.part`: what kind of surface of an object was hit.
 PARTS: dict[str, int] = {

@@ -36,9 +36,9 @@ import numpy as np
 
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.satmap import XyzTileMap
-from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
 from sibcl_fg.geometry.geodesy import pixel_to_latlon
 from sibcl_fg.io import atomic_write_bytes, atomic_write_text
+from sibcl_fg.synth.satellite_sim import SatMosaic
 
 log = logging.getLogger(__name__)
 

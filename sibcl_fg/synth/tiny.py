@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from sibcl_fg.data.calib import IMU_HEIGHT_M
-from sibcl_fg.data.synthetic.world import (
+from sibcl_fg.synth.world import (
     CLASSES,
     Buildings,
     Cars,

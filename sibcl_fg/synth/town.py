@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from sibcl_fg.data.synthetic.world import (
+from sibcl_fg.synth.world import (
     CLASSES,
     TOWN_STYLES,
     Buildings,

@@ -17,10 +17,10 @@ from sibcl_fg.data.oxts import DataError, read_oxts_packet
 from sibcl_fg.data.sample import collate_samples
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
 from sibcl_fg.data.satmap import PatchMap, XyzTileMap
-from sibcl_fg.data.synthetic.world import CLASSES
 from sibcl_fg.geometry.geodesy import oxts_to_poses
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.geometry.satellite import body_to_sat_uv
+from sibcl_fg.synth.world import CLASSES
 
 BUILDING = CLASSES["building"]
 

@@ -27,19 +27,19 @@ from sibcl_fg.data.ford import (
 )
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.satmap import SatelliteCoverageError
-from sibcl_fg.data.synthetic.ford_layout import (
+from sibcl_fg.geometry.geodesy import latlon_to_pixel, meters_per_pixel
+from sibcl_fg.geometry.pose import euler_zyx_to_R
+from sibcl_fg.geometry.satellite import body_to_sat_uv
+from sibcl_fg.synth.ford_layout import (
     FordFixtureOptions,
     ford_frame,
     pcd_bytes,
     write_ford_fixture,
 )
-from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import StraightDrive, tiny_town
-from sibcl_fg.data.synthetic.world import CLASSES, GROUND_CLASSES
-from sibcl_fg.geometry.geodesy import latlon_to_pixel, meters_per_pixel
-from sibcl_fg.geometry.pose import euler_zyx_to_R
-from sibcl_fg.geometry.satellite import body_to_sat_uv
+from sibcl_fg.synth.satellite_sim import SatelliteConfig, render_satellite
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.tiny import StraightDrive, tiny_town
+from sibcl_fg.synth.world import CLASSES, GROUND_CLASSES
 
 N_FRAMES = 4
 LOG = "2017-10-26-V2-Log4"

@@ -31,10 +31,10 @@ from sibcl_fg.data.sampling import (
     split_offsets_to_init,
 )
 from sibcl_fg.data.satmap import SatelliteCoverageError, XyzTileMap
-from sibcl_fg.data.synthetic.export import decode_height_cm
-from sibcl_fg.data.synthetic.world import CLASSES, GROUND_CLASSES
 from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel
 from sibcl_fg.geometry.satellite import body_to_sat_uv
+from sibcl_fg.synth.export import decode_height_cm
+from sibcl_fg.synth.world import CLASSES, GROUND_CLASSES
 
 GROUND = np.array([CLASSES[c] for c in GROUND_CLASSES])
 IMU_TO_ROAD_M = 0.93  # the IMU sits 0.93 m above the road (calib.IMU_HEIGHT_M)

@@ -20,9 +20,9 @@ from sibcl_fg.data.satmap import (
     center_crop,
     parse_grid_name,
 )
-from sibcl_fg.data.synthetic.export import satmap_gps_uv
-from sibcl_fg.data.synthetic.world import CLASSES
 from sibcl_fg.geometry.geodesy import latlon_to_pixel, pixel_to_latlon
+from sibcl_fg.synth.export import satmap_gps_uv
+from sibcl_fg.synth.world import CLASSES
 
 BUILDING = CLASSES["building"]
 
@@ -368,8 +368,8 @@ def test_parse_grid_name():
 
 
 def test_sibcl_grid_from_a_mosaic(tmp_path, synth_root, synth_world, tiles):
-    from sibcl_fg.data.synthetic.satellite_sim import SatMosaic
-    from sibcl_fg.data.synthetic.sibcl_layout import write_sibcl_grid
+    from sibcl_fg.synth.satellite_sim import SatMosaic
+    from sibcl_fg.synth.sibcl_layout import write_sibcl_grid
 
     mosaic = _main_mosaic(synth_world)
     img = _stitched(synth_root, mosaic)

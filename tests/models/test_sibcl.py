@@ -199,7 +199,7 @@ def test_loss_without_pab() -> None:
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny synthetic world (2 drives x 2 frames, ~6 s): `sibcl-fg synth`'s pipeline."""
-    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.synth.export import synthesize
 
     root = tmp_path_factory.mktemp("tiny_world")
     synthesize(root, style="suburb", seed=11, n_drives=2, frames=2, size_m=100.0, margin_m=60.0)

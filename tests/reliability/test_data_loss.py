@@ -14,8 +14,8 @@ from sibcl_fg.demo import DEMO_MARKER, DemoConfig, prepare_data, world_differenc
 
 
 def _world_doc(**command) -> dict:
-    from sibcl_fg.data.synthetic.export import EXPORT_VERSION
-    from sibcl_fg.data.synthetic.world import GENERATOR_VERSION
+    from sibcl_fg.synth.export import EXPORT_VERSION
+    from sibcl_fg.synth.world import GENERATOR_VERSION
 
     cmd = {"style": "suburb", "seed": 301, "drives": 1, "frames": 300, "size_m": 400.0,
            "test_style": None, "margin_m": None, **command}  # fmt: skip
@@ -31,7 +31,7 @@ def _world_doc(**command) -> dict:
 def fake_synthesize(monkeypatch: pytest.MonkeyPatch) -> list[Path]:
     """Replace the world generator by one that writes only ``world.json`` (instant); returns
     the list of folders it was asked to write."""
-    from sibcl_fg.data.synthetic import export
+    from sibcl_fg.synth import export
 
     calls: list[Path] = []
 

@@ -27,7 +27,7 @@ def _main(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str]:
 
 def _fail_town(monkeypatch: pytest.MonkeyPatch) -> None:
     """Make the world generator fail after it started writing (a crash, a kill)."""
-    from sibcl_fg.data.synthetic import town
+    from sibcl_fg.synth import town
 
     def boom(*args, **kwargs):
         raise RuntimeError("killed")
@@ -50,7 +50,7 @@ def test_synth_removes_the_marker_when_done(tiny_world: Path) -> None:
 
 
 def test_failed_synth_leaves_a_marked_folder(monkeypatch, tmp_path: Path) -> None:
-    from sibcl_fg.data.synthetic.export import synthesize
+    from sibcl_fg.synth.export import synthesize
 
     _fail_town(monkeypatch)
     with pytest.raises(RuntimeError, match="killed"):

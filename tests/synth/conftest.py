@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import tiny_town
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.tiny import tiny_town
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from sibcl_fg.data.calib import KittiCalib
-from sibcl_fg.data.synthetic.camera_sim import camera_rays, render_camera
-from sibcl_fg.data.synthetic.tiny import level_vehicle_pose
-from sibcl_fg.data.synthetic.world import CLASSES
+from sibcl_fg.synth.camera_sim import camera_rays, render_camera
+from sibcl_fg.synth.tiny import level_vehicle_pose
+from sibcl_fg.synth.world import CLASSES
 
 SUN = np.array([0.4, -0.5, 0.77])
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from sibcl_fg.data.calib import IMU_HEIGHT_M
-from sibcl_fg.data.synthetic.drives import Drive, DriveConfig, generate_drives
-from sibcl_fg.data.synthetic.tiny import tiny_town
-from sibcl_fg.data.synthetic.town import ROAD_CLASSES, generate_town
-from sibcl_fg.data.synthetic.world import CLASSES, Town, TownConfig
+from sibcl_fg.synth.drives import Drive, DriveConfig, generate_drives
+from sibcl_fg.synth.tiny import tiny_town
+from sibcl_fg.synth.town import ROAD_CLASSES, generate_town
+from sibcl_fg.synth.world import CLASSES, Town, TownConfig
 
 SEED = 3
 SMALL = {"size_m": 200.0, "margin_m": 40.0, "ground_res_m": 0.2}

@@ -13,7 +13,8 @@ import pytest
 
 from sibcl_fg.data.calib import KittiCalib, read_kitti_calib
 from sibcl_fg.data.oxts import read_timestamps
-from sibcl_fg.data.synthetic.export import (
+from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel, oxts_to_poses
+from sibcl_fg.synth.export import (
     SATMAP_SIZE_PX,
     ExportOptions,
     decode_height_cm,
@@ -24,13 +25,12 @@ from sibcl_fg.data.synthetic.export import (
     town_date,
     write_world,
 )
-from sibcl_fg.data.synthetic.lidar_sim import LidarConfig
-from sibcl_fg.data.synthetic.oxts_sim import KITTI_OXTS_DATAFORMAT
-from sibcl_fg.data.synthetic.satellite_sim import SatelliteConfig, render_satellite
-from sibcl_fg.data.synthetic.scene import SceneCaster
-from sibcl_fg.data.synthetic.tiny import StraightDrive, tiny_town
-from sibcl_fg.data.synthetic.world import CLASSES
-from sibcl_fg.geometry.geodesy import LocalFrame, latlon_to_pixel, oxts_to_poses
+from sibcl_fg.synth.lidar_sim import LidarConfig
+from sibcl_fg.synth.oxts_sim import KITTI_OXTS_DATAFORMAT
+from sibcl_fg.synth.satellite_sim import SatelliteConfig, render_satellite
+from sibcl_fg.synth.scene import SceneCaster
+from sibcl_fg.synth.tiny import StraightDrive, tiny_town
+from sibcl_fg.synth.world import CLASSES
 
 N_FRAMES = 3
 STAMP_RE = re.compile(r"^\d{4}-\d{2}-\d{2} \d{2}:\d{2}:\d{2}\.\d{9}$")
@@ -275,7 +275,7 @@ def lidar_on_truth(w: dict, k: int, i: int, shift_enu=(0.0, 0.0)) -> tuple[float
     true_xyz = xyz - np.r_[shift_enu, 0.0]
     dirs = true_xyz - origin
     rng_m = np.linalg.norm(dirs, axis=1)
-    from sibcl_fg.data.synthetic.export import moving_cars_at
+    from sibcl_fg.synth.export import moving_cars_at
 
     dyn = moving_cars_at(w["town"], drive, drive.timestamps_s[i], 4.0)
     hits = caster.cast(origin, dirs, rng_m + 0.3, dyn)
@@ -329,7 +329,7 @@ def test_same_arguments_same_bytes_other_seed_other_bytes(world, tmp_path):
 
 
 def test_splits_rule():
-    from sibcl_fg.data.synthetic.export import DriveExport, TownExport, make_splits
+    from sibcl_fg.synth.export import DriveExport, TownExport, make_splits
 
     def town(role, date, n_drives, n_frames):
         drives = [

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from sibcl_fg.data.calib import KittiCalib
-from sibcl_fg.data.synthetic.camera_sim import render_camera
-from sibcl_fg.data.synthetic.lidar_sim import LidarConfig, beam_elevations_deg, simulate_scan
-from sibcl_fg.data.synthetic.tiny import level_vehicle_pose
-from sibcl_fg.data.synthetic.world import CLASSES
+from sibcl_fg.synth.camera_sim import render_camera
+from sibcl_fg.synth.lidar_sim import LidarConfig, beam_elevations_deg, simulate_scan
+from sibcl_fg.synth.tiny import level_vehicle_pose
+from sibcl_fg.synth.world import CLASSES
 
 CAL = KittiCalib()
 

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from sibcl_fg.data.oxts import read_oxts_dir
-from sibcl_fg.data.synthetic.oxts_sim import (
+from sibcl_fg.geometry.geodesy import OXTS_FIELDS, LocalFrame, oxts_to_poses
+from sibcl_fg.synth.oxts_sim import (
     GRAVITY_MPS2,
     KITTI_OXTS_DATAFORMAT,
     ImuNoise,
@@ -16,7 +17,6 @@ from sibcl_fg.data.synthetic.oxts_sim import (
     format_oxts_line,
     write_oxts_dir,
 )
-from sibcl_fg.geometry.geodesy import OXTS_FIELDS, LocalFrame, oxts_to_poses
 
 REAL_DAY = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "kitti_raw"
 REAL_OXTS = REAL_DAY / "2011_09_26" / "2011_09_26_drive_0001_sync" / "oxts"
@@ -155,9 +155,9 @@ def test_line_format_matches_the_real_files():
 
 
 def test_generated_drive_round_trip(tmp_path):
-    from sibcl_fg.data.synthetic.drives import DriveConfig, generate_drives
-    from sibcl_fg.data.synthetic.town import generate_town
-    from sibcl_fg.data.synthetic.world import TownConfig
+    from sibcl_fg.synth.drives import DriveConfig, generate_drives
+    from sibcl_fg.synth.town import generate_town
+    from sibcl_fg.synth.world import TownConfig
 
     cfg = TownConfig(style="rural", seed=5, size_m=80.0, margin_m=20.0)
     town = generate_town(cfg)

@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sibcl_fg.data.synthetic import scene as scene_mod
-from sibcl_fg.data.synthetic.materials import (
+from sibcl_fg.synth import scene as scene_mod
+from sibcl_fg.synth.materials import (
     CAMERA_APPEARANCE,
     SATELLITE_APPEARANCE,
     albedo,
     reflectance,
 )
-from sibcl_fg.data.synthetic.scene import PARTS, SceneCaster, terrain_mesh, triangulate_polygon
-from sibcl_fg.data.synthetic.world import CLASSES, Cars
+from sibcl_fg.synth.scene import PARTS, SceneCaster, terrain_mesh, triangulate_polygon
+from sibcl_fg.synth.world import CLASSES, Cars
 
 
 def down(caster, xy, dynamic=None, z0=1000.0):

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from sibcl_fg.data.synthetic.town import (
+from sibcl_fg.synth.town import (
     CURB_WIDTH_M,
     LANE_OFFSET_M,
     PARKING_LANE_M,
@@ -18,7 +18,7 @@ from sibcl_fg.data.synthetic.town import (
     node_degrees,
     town_summary,
 )
-from sibcl_fg.data.synthetic.world import CLASSES, TOWN_STYLES, Town, TownConfig
+from sibcl_fg.synth.world import CLASSES, TOWN_STYLES, Town, TownConfig
 
 SEED = 1
 SMALL = {"size_m": 200.0, "margin_m": 40.0, "ground_res_m": 0.2}
