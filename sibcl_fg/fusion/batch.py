@@ -20,6 +20,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from . import map_bias
 from .config import FusionConfig
 from .graph import (
     as_array,
@@ -56,6 +57,7 @@ class BatchResult:
     inlier: np.ndarray  # (N,) bool: the chosen fix agrees with the result (fallback.inlier_chi2)
     fallback: bool  # too few fixes agreed: all were dropped, the result is prior + odometry
     rounds: int  # re-assignment rounds of the alternatives that changed a choice
+    map_offset: np.ndarray | None = None  # (N, 2) east, north m: the map's offset (map_bias)
 
     @property
     def n_fixes(self) -> int:
@@ -72,6 +74,9 @@ class _Drive:
     cand_cov: np.ndarray  # (N, K, 3, 3) their floored world covariances
     valid: np.ndarray  # (N, K) usable candidates
     start: np.ndarray  # (N, 3) the first linearisation point
+    step_m: np.ndarray  # (N-1,) distance travelled in each odometry step
+    jumps: np.ndarray  # frames where the map offset may jump (map_bias)
+    offset0: np.ndarray | None  # (N, 2) the map offsets the jumps give (map_bias)
 
 
 def _odometry_factors(cfg: FusionConfig, deltas: np.ndarray, dt_s: np.ndarray) -> tuple:
@@ -116,24 +121,60 @@ def _graph(cfg: FusionConfig, drive: _Drive, choice: np.ndarray) -> gtsam.Nonlin
     graph.add(drive.prior)
     for factor in drive.odometry:
         graph.add(factor)
+    biased = cfg.map_bias.enabled
+    if biased:
+        for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps):
+            graph.add(factor)
     for k in np.flatnonzero(choice >= 0):
         T, C = drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]]
         noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix)
-        graph.add(gtsam.PriorFactorPose2(X(int(k)), pose2(T), noise))
+        if biased:
+            graph.add(map_bias.fix_factor(int(k), pose2(T), noise))
+        else:
+            graph.add(gtsam.PriorFactorPose2(X(int(k)), pose2(T), noise))
     return graph
 
 
+@dataclass
+class _Solution:
+    poses: np.ndarray  # (N, 3)
+    offset: np.ndarray | None  # (N, 2) map offsets, with map_bias
+    values: gtsam.Values
+    error: float
+
+    def in_map(self) -> np.ndarray:
+        """The poses as the map sees them (where the fixes measure them)."""
+        if self.offset is None:
+            return self.poses
+        return np.concatenate([self.poses[:, :2] + self.offset, self.poses[:, 2:]], 1)
+
+
+def _lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Values:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+
 def _optimise(
-    graph: gtsam.NonlinearFactorGraph, start: np.ndarray
-) -> tuple[np.ndarray, gtsam.Values]:
+    cfg: FusionConfig,
+    drive: _Drive,
+    graph: gtsam.NonlinearFactorGraph,
+    start: np.ndarray,
+    offset: np.ndarray | None = None,
+) -> _Solution:
+    """LM from ``start`` (N, 3) (and, with map bias, from the map offsets ``offset`` or those
+    of the jumps)."""
+    n = len(start)
     values = gtsam.Values()
     for k, T in enumerate(start):
         values.insert(X(k), pose2(T))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    poses = np.asarray(gtsam.utilities.extractPose2(result), dtype=float).reshape(len(start), 3)
-    return poses, result
+    if cfg.map_bias.enabled:
+        map_bias.insert_offsets(values, drive.offset0 if offset is None else offset)
+    result = _lm(graph, values)
+    poses = np.array([[result.atPose2(X(k)).x(), result.atPose2(X(k)).y(),
+                       result.atPose2(X(k)).theta()] for k in range(n)])  # fmt: skip
+    offs = map_bias.read_offsets(result, n) if cfg.map_bias.enabled else None
+    return _Solution(poses, offs, result, graph.error(result))
 
 
 def _mahalanobis2(drive: _Drive, poses: np.ndarray) -> np.ndarray:
@@ -193,7 +234,15 @@ def _prepare(
         dead_reckon(T_prior, filled) if initial is None else as_array("initial", initial, (n, 3))
     )
     log.debug("batch: %d frames, %d bridged steps", n, int(bridged.sum()))
-    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start)
+    step_m = np.hypot(filled[:, 0], filled[:, 1])
+    jumps, offset0 = np.zeros(0, dtype=int), None
+    if cfg.map_bias.enabled:
+        first = np.argmax(valid, 1)
+        fix_en = cand_pose[np.arange(n), first, :2]
+        jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_en, start[:, :2], valid.any(1))
+        offset0 = map_bias.jump_offsets(n, jumps, steps)
+        log.info("batch: map offset may jump at frames %s", jumps.tolist())
+    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start, step_m, jumps, offset0)
 
 
 def solve_batch(
@@ -226,16 +275,16 @@ def solve_batch(
     # the first usable candidate (the fix itself unless it is unusable)
     choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
     graph = _graph(cfg, drive, choice)
-    poses, result = _optimise(graph, drive.start)
+    sol = _optimise(cfg, drive, graph, drive.start)
     rounds = 0
     while drive.cand_pose.shape[1] > 1 and rounds < cfg.hypotheses.max_rounds:
-        new = _nearest(drive, poses)
+        new = _nearest(drive, sol.in_map())
         if np.array_equal(new, choice):
             break
         choice, rounds = new, rounds + 1
         graph = _graph(cfg, drive, choice)
-        poses, result = _optimise(graph, poses)
-    inlier = _agreeing(cfg, drive, choice, poses)
+        sol = _optimise(cfg, drive, graph, sol.poses, sol.offset)
+    inlier = _agreeing(cfg, drive, choice, sol.in_map())
     n_used = int((choice >= 0).sum())
     fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))
     if fallback:
@@ -243,15 +292,15 @@ def solve_batch(
                     int(inlier.sum()), n_used)  # fmt: skip
         choice = np.full(n, -1)
         graph = _graph(cfg, drive, choice)
-        poses, result = _optimise(graph, drive.start)
+        sol = _optimise(cfg, drive, graph, drive.start)
     log.info("batch: %d frames, %d fixes, %d re-assignment rounds%s", n, int((choice >= 0).sum()),
              rounds, ", fallback to odometry" if fallback else "")  # fmt: skip
     covs = np.full((n, 3, 3), np.nan)
     if compute_covariance:
-        marginals = gtsam.Marginals(graph, result)
+        marginals = gtsam.Marginals(graph, sol.values)
         C_body = np.stack([marginals.marginalCovariance(X(k)) for k in range(n)])
-        covs = body_to_world_cov(C_body, poses[:, 2])
-    return BatchResult(poses, covs, choice >= 0, choice, inlier, fallback, rounds)
+        covs = body_to_world_cov(C_body, sol.poses[:, 2])
+    return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset)
 
 
 def smooth_batch(

@@ -97,6 +97,35 @@ class FallbackConfig:
 
 
 @dataclass
+class MapBiasConfig:
+    """An offset between the satellite map and the world, estimated by the batch smoother: one
+    2-D offset per frame, a slow random walk along the drive that may jump where the fixes
+    jump against the odometry, so that a locally misregistered region of the map is absorbed
+    as a jump in and a jump out instead of dragging the trajectory."""
+
+    enabled: bool = False
+    # m, each stretch between jumps is held at zero offset by a Cauchy prior of this sigma
+    # (on its middle frame): firm where the map is right, nearly free in a shifted region
+    prior_sigma_m: float = 0.1
+    walk_sigma_m_per_sqrt_m: float = 0.003  # m per sqrt(m) travelled, the slow part
+    # jumps looked for in (fix - dead reckoning): medians of jump_window frames either side
+    # that differ by more than jump_min_m (less a drift's slope) let the walk step by
+    # jump_sigma_m there
+    jump_window: int = 20  # frames
+    jump_min_m: float = 1.0  # m
+    jump_sigma_m: float = 3.0  # m, the sigma of the walk's step at a jump
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        check_range("prior_sigma_m", self.prior_sigma_m, gt=0)
+        check_range("walk_sigma_m_per_sqrt_m", self.walk_sigma_m_per_sqrt_m, gt=0)
+        check_range("jump_window", self.jump_window, ge=2)
+        check_range("jump_min_m", self.jump_min_m, gt=0)
+        check_range("jump_sigma_m", self.jump_sigma_m, gt=0)
+
+
+@dataclass
 class FusionConfig:
     """The fusion back end: odometry noise, fix handling and iSAM2 settings."""
 
@@ -104,5 +133,6 @@ class FusionConfig:
     fix: FixConfig = field(default_factory=FixConfig)
     hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
     fallback: FallbackConfig = field(default_factory=FallbackConfig)
+    map_bias: MapBiasConfig = field(default_factory=MapBiasConfig)
     isam_relinearize_threshold: float = 0.01  # tangent units (m, rad), iSAM2 relinearisation
     isam_relinearize_skip: int = 1  # updates between relinearisation checks

@@ -120,3 +120,61 @@ def test_fallback_to_odometry_when_fixes_disagree():
 def test_bad_settings_name_their_key(section, key, value):
     with pytest.raises(ConfigError, match=f"{section}.{key}"):
         from_dict(FusionConfig, {section: {key: value}})
+
+
+def _shifted_region(seed: int, shift_m: tuple[float, float] | None):
+    """600 frames (480 m); fixes of frames 250-450 (20 s) come from a map region shifted by
+    ``shift_m`` (east, north)."""
+    rng = np.random.default_rng(seed)
+    n = 600
+    T_gt = curvy_path(n, DT_S, speed_mps=8.0, seed=seed)
+    odom = drift_odometry(T_gt, OdomDriftModel(scale_error=0.01, yaw_bias_deg_per_m=0.01), rng)
+    fix, cov, _ = draw_fixes(T_gt, FixErrorModel(0.3, 0.3, 1.0), rng)
+    region = (np.arange(n) >= 250) & (np.arange(n) < 450)
+    if shift_m is not None:
+        fix[region, :2] += np.asarray(shift_m)
+    return T_gt, odom, fix, cov, region
+
+
+@pytest.mark.parametrize("shift_m", [(2.0, 0.0), (-1.2, 1.6)])
+def test_map_bias_absorbs_a_shifted_region(shift_m):
+    T_gt, odom, fix, cov, region = _shifted_region(3, shift_m)
+    n = len(T_gt)
+    args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    plain = solve_batch(FusionConfig(), *args)
+    biased = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": True}}), *args)
+    err0 = position_errors_m(plain.poses, T_gt)
+    err = position_errors_m(biased.poses, T_gt)
+    assert plain.map_offset is None and np.median(err0[region]) > 1.5  # dragged by the map
+    assert np.median(err[region]) < 0.5 and np.median(err[~region]) < 0.2
+    inside = np.median(biased.map_offset[region], 0)
+    assert np.hypot(*(inside - shift_m)) < 0.6 and np.abs(biased.map_offset[:200]).max() < 0.3
+
+
+def test_map_bias_costs_little_on_a_right_map():
+    T_gt, odom, fix, cov, _ = _shifted_region(8, None)
+    n = len(T_gt)
+    args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    err0 = position_errors_m(solve_batch(FusionConfig(), *args).poses, T_gt)
+    res = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": True}}), *args)
+    err = position_errors_m(res.poses, T_gt)
+    assert np.median(err) < max(1.5 * np.median(err0), 0.15)
+    assert np.abs(res.map_offset).max() < 0.5
+
+
+def test_jumps_are_found_on_drift_and_noise():
+    from sibcl_fg.fusion.config import MapBiasConfig
+    from sibcl_fg.fusion.map_bias import find_jumps
+
+    rng = np.random.default_rng(0)
+    n = 500
+    drift = np.stack([np.linspace(0, 6, n) ** 1.5, np.linspace(0, -4, n)], -1)  # m, smooth
+    r = drift + rng.normal(0, 0.3, (n, 2))
+    r[rng.random(n) < 0.1] += rng.uniform(-20, 20, (1, 2))  # gross outliers
+    cfg = MapBiasConfig(enabled=True)
+    frames, _ = find_jumps(cfg, r, np.zeros((n, 2)), np.ones(n, bool))
+    assert len(frames) == 0
+    r[200:320] += [1.5, -1.5]
+    frames, steps = find_jumps(cfg, r, np.zeros((n, 2)), np.ones(n, bool))
+    assert len(frames) == 2 and abs(frames[0] - 200) <= 4 and abs(frames[1] - 320) <= 4
+    np.testing.assert_allclose(steps, [[1.5, -1.5], [-1.5, 1.5]], atol=0.4)
