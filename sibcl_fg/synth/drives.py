@@ -31,13 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sibcl_fg.data.calib import IMU_HEIGHT_M
-from sibcl_fg.synth.town import (
-    _arc,
-    _at,
-    edge_clearances_m,
-    lane_polyline,
-    node_degrees,
-)
+from sibcl_fg.synth.geom2d import arc_lengths, at_arc
+from sibcl_fg.synth.roads import edge_clearances_m, lane_polyline, node_degrees
 from sibcl_fg.synth.world import TOWN_STYLES, Town
 
 WHEELBASE_M = 2.7  # m
@@ -234,7 +229,7 @@ class _Graph:
         self.roads = roads
         self.deg = node_degrees(roads)
         self.clear = edge_clearances_m(roads)
-        self.arcs = [_arc(p) for p in roads.polylines]
+        self.arcs = [arc_lengths(p) for p in roads.polylines]
         xmin, ymin, xmax, ymax = town.extent
         ext_half = min(-xmin, -ymin, xmax, ymax)
         core = float(town.extras.get("core_half_m", town.config.size_m / 2))
@@ -308,7 +303,7 @@ class _Graph:
         arc = self.arcs[e] if fwd else self.arcs[e][-1] - self.arcs[e][::-1]
         L = arc[-1]
         s = (max(L - 5.0, 0.0), L) if at_end else (0.0, min(5.0, L))
-        q, _ = _at(p, arc, np.array(s))
+        q, _ = at_arc(p, arc, np.array(s))
         d = q[1] - q[0]
         return d / max(np.linalg.norm(d), 1e-9)
 
@@ -382,7 +377,7 @@ def _lane_path(g: _Graph, route: list[tuple[int, bool]], offset: float):
     prev_end = prev_dir = None
     for e, fwd in route:
         poly = g.oriented(e, fwd)
-        arc = _arc(poly)
+        arc = arc_lengths(poly)
         L = arc[-1]
         c0, c1 = g.clear[e] if fwd else g.clear[e][::-1]
         n0, n1 = g.roads.edges[e] if fwd else g.roads.edges[e][::-1]
@@ -394,8 +389,8 @@ def _lane_path(g: _Graph, route: list[tuple[int, bool]], offset: float):
             tr0, tr1 = tr0 * f, tr1 * f
         lane = lane_polyline(poly, offset)
         inner = (arc > tr0) & (arc < L - tr1)
-        q0, _ = _at(lane, arc, np.array([tr0]))
-        q1, _ = _at(lane, arc, np.array([L - tr1]))
+        q0, _ = at_arc(lane, arc, np.array([tr0]))
+        q1, _ = at_arc(lane, arc, np.array([L - tr1]))
         seg = np.concatenate([q0, lane[inner], q1])
         d0 = seg[min(2, len(seg) - 1)] - seg[0]
         d1 = seg[-1] - seg[max(len(seg) - 3, 0)]
@@ -405,9 +400,9 @@ def _lane_path(g: _Graph, route: list[tuple[int, bool]], offset: float):
             con = _connector(prev_end, prev_dir, seg[0], d0)
             turn_at.append(total)
             pieces.append(con[1:-1])
-            total += float(_arc(np.concatenate([[prev_end], con[1:-1], [seg[0]]]))[-1])
+            total += float(arc_lengths(np.concatenate([[prev_end], con[1:-1], [seg[0]]]))[-1])
         pieces.append(seg)
-        total += float(_arc(seg)[-1])
+        total += float(arc_lengths(seg)[-1])
         prev_end, prev_dir = seg[-1], d1
     path = np.concatenate(pieces)
     return path, np.asarray(turn_at)
@@ -416,7 +411,7 @@ def _lane_path(g: _Graph, route: list[tuple[int, bool]], offset: float):
 def _resample_ds(poly: np.ndarray, ds: float) -> np.ndarray:
     keep = np.concatenate([[True], np.linalg.norm(np.diff(poly, axis=0), axis=1) > 1e-6])
     poly = poly[keep]
-    arc = _arc(poly)
+    arc = arc_lengths(poly)
     s = np.arange(0.0, arc[-1], ds)
     return np.stack([np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1])], -1)
 
@@ -474,7 +469,7 @@ def _build(town, g, route, cfg, rng, need_s):
     raw, turn_at = _lane_path(g, route, cfg.lane_offset_m)
     ds = PATH_DS_M
     xy = _resample_ds(raw, ds)
-    raw_len = float(_arc(raw)[-1])
+    raw_len = float(arc_lengths(raw)[-1])
     xy = _gauss_smooth(xy, PATH_SMOOTH_SIGMA_M / ds)
     xy = _resample_ds(xy, ds)
     K = len(xy)
