@@ -274,103 +274,128 @@ def _ground_albedo(cls: np.ndarray, x: np.ndarray, y: np.ndarray, app: Appearanc
     return out
 
 
+def _wall_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Walls: facade colour per building with grain, windows (glass reflecting the sky) and
+    doors."""
+    sd = app.seed
+    uvw, st, ob = hits.uvw[i], hits.style[i].astype(np.int64), hits.obj_id[i]
+    pal = app.facade_palette
+    base = pal[(st + 2 * ob) % len(pal)] * (0.85 + 0.3 * hash01(ob, seed=sd + 20))[:, None]
+    grain = 0.9 + 0.2 * hash01(
+        np.floor(uvw[:, 0] / 0.1), np.floor(uvw[:, 1] / 0.1), ob, seed=sd + 21
+    )
+    col = base * grain[:, None]
+    window, door, wid = facade_layout(uvw, st)
+    refl = hash01(wid, ob, seed=sd + 22)[:, None] * 0.6
+    glass = app.window * (1 - refl) + app.window_sky * refl
+    col = np.where(window[:, None], glass, col)
+    return np.where(door[:, None], app.door, col)
+
+
+def _roof_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Roofs: four textures by roof_style (gravel, tiles, membrane, concrete), AC units on
+    all but the tiled ones."""
+    sd = app.seed
+    x, y = hits.xyz[i, 0], hits.xyz[i, 1]
+    u, v = hits.uvw[i, 0], hits.uvw[i, 1]
+    st, ob = hits.style[i].astype(np.int64) % 4, hits.obj_id[i]
+    col = app.roof_palette[st] * (0.85 + 0.3 * hash01(ob, seed=sd + 30))[:, None]
+    fine = hash01(np.floor(x / 0.06), np.floor(y / 0.06), seed=sd + 31)
+    tex = np.ones(len(i), np.float32)
+    tex = np.where(st == 0, 0.8 + 0.4 * fine, tex)  # gravel
+    tiles = (np.mod(v, 0.5) < 0.06) | (np.mod(u + 0.15 * np.floor(v / 0.5), 0.3) < 0.04)
+    tex = np.where(st == 1, np.where(tiles, 0.75, 0.9 + 0.2 * fine), tex)
+    seams = np.mod(u, 1.0) < 0.05
+    tex = np.where(st == 2, np.where(seams, 1.5, 0.95 + 0.1 * fine), tex)
+    patches = fbm(x, y, 3.0, 2, sd + 32)
+    tex = np.where(st == 3, 0.8 + 0.4 * patches, tex)
+    col *= tex[:, None]
+    cu, cv = np.floor(u / 3.5), np.floor(v / 3.5)
+    fu, fv = u / 3.5 - cu, v / 3.5 - cv
+    unit = (hash01(cu, cv, ob, seed=sd + 33) < 0.18) & (st != 1)
+    unit &= (np.abs(fu - 0.5) < 0.22) & (np.abs(fv - 0.5) < 0.16)
+    return np.where(unit[:, None], app.roof_detail, col)
+
+
+def _trunk_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Trunks: bark blocks around and along the trunk."""
+    bark = 0.75 + 0.5 * hash01(
+        np.floor(hits.uvw[i, 0] * 5),
+        np.floor(hits.uvw[i, 1] * 6),
+        hits.obj_id[i],
+        seed=app.seed + 40,
+    )
+    return app.trunk * bark[:, None]
+
+
+def _canopy_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Canopies: the season's colour varied per tree, with leaf clumps."""
+    sd = app.seed
+    x, y = hits.xyz[i, 0], hits.xyz[i, 1]
+    ob = hits.obj_id[i]
+    z = hits.xyz[i, 2]
+    var = 1 + app.canopy_variation * (hash01(ob, np.arange(3)[:, None], seed=sd + 50).T - 0.5) * 2
+    clumps = 1 + app.canopy_contrast * (fbm(x + 0.8 * z, y - 0.6 * z, 1.2, 2, sd + 51) - 0.5) * 2
+    return app.canopy * var * clumps[:, None]
+
+
+def _pole_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Poles: bare metal."""
+    return app.pole
+
+
+def _sign_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Sign plates: a coloured face with a white rim at the front, metal at the back."""
+    front = hits.uvw[i, 0] > 0
+    face = app.sign_palette[hits.obj_id[i] % len(app.sign_palette)]
+    rim = np.maximum(np.abs(hits.uvw[i, 1]), np.abs(hits.uvw[i, 2])) > 0.25
+    face = np.where(rim[:, None], app.sign_palette[0], face)
+    return np.where(front[:, None], face, app.pole)
+
+
+def _car_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Car bodies and cabins: Cars.colour on the body and the cabin roof, glass on the cabin
+    sides."""
+    part = hits.part
+    col = hits.colour[i] * np.float32(app.car_gain)
+    if app.car_saturation != 1.0:
+        grey = col.mean(1, keepdims=True)
+        col = grey + (col - grey) * np.float32(app.car_saturation)
+    glass = (part[i] == PARTS["car_cabin"]) & (np.abs(hits.normal[i, 2]) < 0.7)
+    return np.where(glass[:, None], app.car_glass, col)
+
+
+def _wheel_albedo(hits: Hits, i: np.ndarray, app: Appearance) -> np.ndarray:
+    """Wheels: black."""
+    return app.car_wheel
+
+
+_ALBEDO_BY_PART = (
+    (("wall",), _wall_albedo),
+    (("roof",), _roof_albedo),
+    (("trunk",), _trunk_albedo),
+    (("canopy",), _canopy_albedo),
+    (("pole",), _pole_albedo),
+    (("sign",), _sign_albedo),
+    (("car_body", "car_cabin"), _car_albedo),
+    (("car_wheel",), _wheel_albedo),
+)
+"""The albedo of each object part (terrain has its own, by ground class)."""
+
+
 def albedo(hits: Hits, town: Town, appearance: Appearance = CAMERA_APPEARANCE) -> np.ndarray:
     """(N, 3) float32 linear albedo of the hits (0 on misses), graded by `appearance`."""
     del town  # everything needed travels in the hits (kept in the signature for future textures)
     app = appearance
-    sd = app.seed
-    n = len(hits)
-    out = np.zeros((n, 3), np.float32)
+    out = np.zeros((len(hits), 3), np.float32)
     part = hits.part
-    x, y = hits.xyz[:, 0], hits.xyz[:, 1]
-
     i = np.flatnonzero(part == PARTS["terrain"])
     if len(i):
-        out[i] = _ground_albedo(hits.class_id[i], x[i], y[i], app)
-
-    # walls: facade colour with windows and doors
-    i = np.flatnonzero(part == PARTS["wall"])
-    if len(i):
-        uvw, st, ob = hits.uvw[i], hits.style[i].astype(np.int64), hits.obj_id[i]
-        pal = app.facade_palette
-        base = pal[(st + 2 * ob) % len(pal)] * (0.85 + 0.3 * hash01(ob, seed=sd + 20))[:, None]
-        grain = 0.9 + 0.2 * hash01(
-            np.floor(uvw[:, 0] / 0.1), np.floor(uvw[:, 1] / 0.1), ob, seed=sd + 21
-        )
-        col = base * grain[:, None]
-        window, door, wid = facade_layout(uvw, st)
-        refl = hash01(wid, ob, seed=sd + 22)[:, None] * 0.6
-        glass = app.window * (1 - refl) + app.window_sky * refl
-        col = np.where(window[:, None], glass, col)
-        col = np.where(door[:, None], app.door, col)
-        out[i] = col
-
-    # roofs: four textures by roof_style, details on the flat ones
-    i = np.flatnonzero(part == PARTS["roof"])
-    if len(i):
-        u, v = hits.uvw[i, 0], hits.uvw[i, 1]
-        st, ob = hits.style[i].astype(np.int64) % 4, hits.obj_id[i]
-        col = app.roof_palette[st] * (0.85 + 0.3 * hash01(ob, seed=sd + 30))[:, None]
-        fine = hash01(np.floor(x[i] / 0.06), np.floor(y[i] / 0.06), seed=sd + 31)
-        tex = np.ones(len(i), np.float32)
-        tex = np.where(st == 0, 0.8 + 0.4 * fine, tex)  # gravel
-        tiles = (np.mod(v, 0.5) < 0.06) | (np.mod(u + 0.15 * np.floor(v / 0.5), 0.3) < 0.04)
-        tex = np.where(st == 1, np.where(tiles, 0.75, 0.9 + 0.2 * fine), tex)
-        seams = np.mod(u, 1.0) < 0.05
-        tex = np.where(st == 2, np.where(seams, 1.5, 0.95 + 0.1 * fine), tex)
-        patches = fbm(x[i], y[i], 3.0, 2, sd + 32)
-        tex = np.where(st == 3, 0.8 + 0.4 * patches, tex)
-        col *= tex[:, None]
-        cu, cv = np.floor(u / 3.5), np.floor(v / 3.5)
-        fu, fv = u / 3.5 - cu, v / 3.5 - cv
-        unit = (hash01(cu, cv, ob, seed=sd + 33) < 0.18) & (st != 1)
-        unit &= (np.abs(fu - 0.5) < 0.22) & (np.abs(fv - 0.5) < 0.16)
-        col = np.where(unit[:, None], app.roof_detail, col)
-        out[i] = col
-
-    i = np.flatnonzero(part == PARTS["trunk"])
-    if len(i):
-        bark = 0.75 + 0.5 * hash01(
-            np.floor(hits.uvw[i, 0] * 5), np.floor(hits.uvw[i, 1] * 6), hits.obj_id[i], seed=sd + 40
-        )
-        out[i] = app.trunk * bark[:, None]
-
-    i = np.flatnonzero(part == PARTS["canopy"])
-    if len(i):
-        ob = hits.obj_id[i]
-        z = hits.xyz[i, 2]
-        var = (
-            1 + app.canopy_variation * (hash01(ob, np.arange(3)[:, None], seed=sd + 50).T - 0.5) * 2
-        )
-        clumps = (
-            1
-            + app.canopy_contrast * (fbm(x[i] + 0.8 * z, y[i] - 0.6 * z, 1.2, 2, sd + 51) - 0.5) * 2
-        )
-        out[i] = app.canopy * var * clumps[:, None]
-
-    i = np.flatnonzero(part == PARTS["pole"])
-    if len(i):
-        out[i] = app.pole
-    i = np.flatnonzero(part == PARTS["sign"])
-    if len(i):
-        front = hits.uvw[i, 0] > 0
-        face = app.sign_palette[hits.obj_id[i] % len(app.sign_palette)]
-        rim = np.maximum(np.abs(hits.uvw[i, 1]), np.abs(hits.uvw[i, 2])) > 0.25
-        face = np.where(rim[:, None], app.sign_palette[0], face)
-        out[i] = np.where(front[:, None], face, app.pole)
-
-    # cars: Cars.colour on the body and the cabin roof, glass on the cabin sides, black wheels
-    i = np.flatnonzero((part == PARTS["car_body"]) | (part == PARTS["car_cabin"]))
-    if len(i):
-        col = hits.colour[i] * np.float32(app.car_gain)
-        if app.car_saturation != 1.0:
-            grey = col.mean(1, keepdims=True)
-            col = grey + (col - grey) * np.float32(app.car_saturation)
-        glass = (part[i] == PARTS["car_cabin"]) & (np.abs(hits.normal[i, 2]) < 0.7)
-        out[i] = np.where(glass[:, None], app.car_glass, col)
-    i = np.flatnonzero(part == PARTS["car_wheel"])
-    if len(i):
-        out[i] = app.car_wheel
+        out[i] = _ground_albedo(hits.class_id[i], hits.xyz[i, 0], hits.xyz[i, 1], app)
+    for names, part_albedo in _ALBEDO_BY_PART:
+        i = np.flatnonzero(np.isin(part, [PARTS[n] for n in names]))
+        if len(i):
+            out[i] = part_albedo(hits, i, app)
     return _grade(np.clip(out, 0, 1), app)
 
 

@@ -214,6 +214,27 @@ def _down_rays(
     return origins, dirs
 
 
+@dataclass(frozen=True)
+class _View:
+    """The straight-down view of a mosaic: its global pixel box and where the rays start."""
+
+    frame: LocalFrame
+    px0: int  # global pixel column of the top-left pixel
+    py0: int  # global pixel row of the top-left pixel
+    width: int  # px
+    height: int  # px
+    zoom: int
+    scale: int
+    z_top: float  # m, local z the rays start from (above everything)
+    max_range: float  # m, ray length (down to below the lowest terrain)
+
+    def rays(
+        self, gpx: np.ndarray, gpy: np.ndarray, shift: tuple[float, float] = (0.0, 0.0)
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Downward rays through continuous global pixels ``(gpx, gpy)``."""
+        return _down_rays(self.frame, gpx, gpy, self.zoom, self.scale, self.z_top, shift)
+
+
 def render_satellite(
     town: Town,
     frame: LocalFrame,
@@ -231,17 +252,47 @@ def render_satellite(
     zoom, scale = int(cfg.zoom), int(cfg.scale)
     px0, py0, width, height = mosaic_bounds(town, frame, zoom, scale)
     z_lo, z_top = _scene_z_range(town)
-    max_range = z_top - z_lo
-    sun = cfg.sun_dir_enu
-
+    view = _View(frame, px0, py0, width, height, zoom, scale, z_top, z_top - z_lo)
     if truth_caster is None:
         truth_caster = SceneCaster(town)  # the drive's world: parked cars
     sat_caster = SceneCaster(town, include_parked_cars=False, cars=town.satellite_cars)
+    class_id, alt_m = _truth_rasters(truth_caster, view, int(cfg.chunk_px))
+    _stamp_thin_objects(town, frame, class_id, alt_m, px0, py0, zoom, scale)
+    linear = _radiance(sat_caster, town, view, cfg)
+    img8 = _sensor_image(linear, cfg, rng, width, height)
+    return SatMosaic(
+        image=np.ascontiguousarray(img8),
+        class_id=class_id,
+        alt_m=alt_m,
+        px0=px0,
+        py0=py0,
+        zoom=zoom,
+        scale=scale,
+    )
 
-    class_id = np.zeros((height, width), np.uint8)
-    alt_m = np.full((height, width), np.nan, np.float32)
-    # the image: one ray per output pixel (full_res_render, then area-downsampled to the
-    # effective resolution and back), or one per effective pixel (sx, sy output px apart)
+
+def _truth_rasters(caster: SceneCaster, view: _View, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """Class and top-surface altitude of each mosaic pixel, from one ray through its centre."""
+    class_id = np.zeros((view.height, view.width), np.uint8)
+    alt_m = np.full((view.height, view.width), np.nan, np.float32)
+    for r, c, h, w in _chunks(view.height, view.width, step):
+        gy, gx = np.mgrid[r : r + h, c : c + w]
+        hits = caster.cast(
+            *view.rays(gx + view.px0 + 0.5, gy + view.py0 + 0.5), view.max_range, None
+        )
+        ok = np.isfinite(hits.t)
+        cls = np.where(ok, hits.class_id, CLASSES["void"]).astype(np.uint8)
+        alt = np.where(ok, hits.xyz[:, 2] + view.frame.alt0, np.nan).astype(np.float32)
+        class_id[r : r + h, c : c + w] = cls.reshape(h, w)
+        alt_m[r : r + h, c : c + w] = alt.reshape(h, w)
+    return class_id, alt_m
+
+
+def _radiance(caster: SceneCaster, town: Town, view: _View, cfg: SatelliteConfig) -> np.ndarray:
+    """Linear radiance of the satellite's world, one ray per output pixel (full_res_render,
+    then area-downsampled to the effective resolution and back by ``_sensor_image``), or one
+    per effective pixel (sx, sy output px apart)."""
+    height, width = view.height, view.width
     f = max(float(cfg.effective_res_factor), 1.0)
     if cfg.full_res_render or f <= 1.0:
         rh, rw, sy, sx = height, width, 1.0, 1.0
@@ -249,32 +300,25 @@ def render_satellite(
         rh, rw = max(int(round(height / f)), 1), max(int(round(width / f)), 1)
         sy, sx = height / rh, width / rw
     linear = np.empty((rh, rw, 3), np.float32)
-
-    step = int(cfg.chunk_px)
-    for r, c, h, w in _chunks(height, width, step):
-        gy, gx = np.mgrid[r : r + h, c : c + w]
-        hits = truth_caster.cast(
-            *_down_rays(frame, gx + px0 + 0.5, gy + py0 + 0.5, zoom, scale, z_top),
-            max_range,
-            None,
-        )
-        ok = np.isfinite(hits.t)
-        cls = np.where(ok, hits.class_id, CLASSES["void"]).astype(np.uint8)
-        alt = np.where(ok, hits.xyz[:, 2] + frame.alt0, np.nan).astype(np.float32)
-        class_id[r : r + h, c : c + w] = cls.reshape(h, w)
-        alt_m[r : r + h, c : c + w] = alt.reshape(h, w)
-    _stamp_thin_objects(town, frame, class_id, alt_m, px0, py0, zoom, scale)
-
-    for r, c, h, w in _chunks(rh, rw, step):
+    sun = cfg.sun_dir_enu
+    for r, c, h, w in _chunks(rh, rw, int(cfg.chunk_px)):
         gy, gx = np.mgrid[r : r + h, c : c + w].astype(np.float64)
         # sample centres on the render grid, in output-pixel units (exact for step 1)
-        cpx = px0 + (gx + 0.5) * sx
-        cpy = py0 + (gy + 0.5) * sy
-        origins, dirs = _down_rays(frame, cpx, cpy, zoom, scale, z_top, cfg.misregistration_m)
-        hits = sat_caster.cast(origins, dirs, max_range, None)
-        linear[r : r + h, c : c + w] = _shade(sat_caster, hits, town, sun, cfg).reshape(h, w, 3)
+        cpx = view.px0 + (gx + 0.5) * sx
+        cpy = view.py0 + (gy + 0.5) * sy
+        origins, dirs = view.rays(cpx, cpy, cfg.misregistration_m)
+        hits = caster.cast(origins, dirs, view.max_range, None)
+        linear[r : r + h, c : c + w] = _shade(caster, hits, town, sun, cfg).reshape(h, w, 3)
         del hits, origins, dirs
+    return linear
 
+
+def _sensor_image(
+    linear: np.ndarray, cfg: SatelliteConfig, rng: np.random.Generator, width: int, height: int
+) -> np.ndarray:
+    """The domain gap: colour grading, lower effective resolution, blur, sensor noise (from
+    ``rng``) and JPEG artefacts; (height, width, 3) uint8 RGB."""
+    f = max(float(cfg.effective_res_factor), 1.0)
     disp = _grade(linear, cfg)
     del linear
     if disp.shape[:2] != (height, width):
@@ -300,15 +344,7 @@ def render_satellite(
         if not ok:
             raise RuntimeError("JPEG encoding failed")
         img8 = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
-    return SatMosaic(
-        image=np.ascontiguousarray(img8),
-        class_id=class_id,
-        alt_m=alt_m,
-        px0=px0,
-        py0=py0,
-        zoom=zoom,
-        scale=scale,
-    )
+    return img8
 
 
 def _stamp(

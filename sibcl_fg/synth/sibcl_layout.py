@@ -163,6 +163,38 @@ def write_sibcl_grid(
     out = Path(out_dir)
     tile_dir = out / f"satmap_{zoom}"
     tile_dir.mkdir(parents=True, exist_ok=True)
+    paths, centres = _write_tiles(src, tile_dir, zoom, scale, tile_px, stride_px, png_compression)
+    if not paths:
+        raise DataError(f"{mosaic_or_tiles_root}: no {tile_px} px grid tile fits in the coverage")
+    grid = SibclGrid(out, tile_dir, paths, np.asarray(centres, np.float64))
+    split_dir = out / split_subdir
+    gps = np.concatenate([grid.centres_latlon, np.zeros((len(paths), 1))], axis=1)
+    split_dir.parent.mkdir(parents=True, exist_ok=True)
+    np.save(split_dir.parent / "satellite_gps_center.npy", gps)
+    if world is not None and all(
+        (world / f"{v}_files.txt").is_file() for v in SIBCL_SPLITS.values()
+    ):
+        for name, theirs in SIBCL_SPLITS.items():
+            keys = _split_keys(world / f"{theirs}_files.txt")
+            grid.split_files[name] = atomic_write_text(
+                split_dir / f"{name}_files.txt", "".join(f"{k}\n" for k in keys)
+            )
+    if link_raw_from is not None:
+        _link_raw_data(Path(link_raw_from) / "raw_data", out / "raw_data")
+    log.info("wrote %d SIBCL grid tiles to %s", len(paths), tile_dir)
+    return grid
+
+
+def _write_tiles(
+    src: Any,
+    tile_dir: Path,
+    zoom: int,
+    scale: int,
+    tile_px: int,
+    stride_px: int,
+    png_compression: int,
+) -> tuple[list[Path], list[tuple[float, float]]]:
+    """Every grid tile the source covers entirely, row-major; (paths, centres lat/lon)."""
     half = tile_px // 2
     centres: list[tuple[float, float]] = []
     paths: list[Path] = []
@@ -186,33 +218,19 @@ def write_sibcl_grid(
                     raise RuntimeError(f"PNG encoding of {name} failed")
                 paths.append(atomic_write_bytes(tile_dir / name, buf.tobytes()))
                 centres.append((lat, lon))
-    if not paths:
-        raise DataError(f"{mosaic_or_tiles_root}: no {tile_px} px grid tile fits in the coverage")
-    grid = SibclGrid(out, tile_dir, paths, np.asarray(centres, np.float64))
-    split_dir = out / split_subdir
-    gps = np.concatenate([grid.centres_latlon, np.zeros((len(paths), 1))], axis=1)
-    split_dir.parent.mkdir(parents=True, exist_ok=True)
-    np.save(split_dir.parent / "satellite_gps_center.npy", gps)
-    if world is not None and all(
-        (world / f"{v}_files.txt").is_file() for v in SIBCL_SPLITS.values()
-    ):
-        for name, theirs in SIBCL_SPLITS.items():
-            keys = _split_keys(world / f"{theirs}_files.txt")
-            grid.split_files[name] = atomic_write_text(
-                split_dir / f"{name}_files.txt", "".join(f"{k}\n" for k in keys)
-            )
-    if link_raw_from is not None:
-        raw_src = Path(link_raw_from) / "raw_data"
-        if not raw_src.is_dir():
-            raise DataError(f"{raw_src}: raw_data folder to link not found")
-        for date_dir in sorted(p for p in raw_src.iterdir() if p.is_dir()):
-            dst = out / "raw_data" / date_dir.name
-            if dst.exists() or dst.is_symlink():
-                continue
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.symlink(date_dir.resolve(), dst, target_is_directory=True)
-    log.info("wrote %d SIBCL grid tiles to %s", len(paths), tile_dir)
-    return grid
+    return paths, centres
+
+
+def _link_raw_data(raw_src: Path, raw_dst: Path) -> None:
+    """Symlink each ``raw_data/<date>`` folder of a world into ``raw_dst`` (existing kept)."""
+    if not raw_src.is_dir():
+        raise DataError(f"{raw_src}: raw_data folder to link not found")
+    for date_dir in sorted(p for p in raw_src.iterdir() if p.is_dir()):
+        dst = raw_dst / date_dir.name
+        if dst.exists() or dst.is_symlink():
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(date_dir.resolve(), dst, target_is_directory=True)
 
 
 __all__ = ["SIBCL_SPLITS", "SibclGrid", "grid_tile_name", "write_sibcl_grid"]
