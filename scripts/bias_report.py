@@ -22,7 +22,7 @@ import numpy as np
 
 from sibcl_fg.errors import DataError
 from sibcl_fg.eval.metrics import signed_stats
-from sibcl_fg.evaluate import read_run
+from sibcl_fg.eval.per_frame import read_run
 
 SECTORS = {"E": 0.0, "N": 90.0, "W": 180.0, "S": -90.0}
 AXES = {"lateral_m": "lateral_m", "longitudinal_m": "longitudinal_m", "yaw_deg": "yaw_deg",

@@ -21,7 +21,7 @@ import numpy as np
 
 from sibcl_fg.errors import DataError
 from sibcl_fg.eval.confidence import GOOD_FIX_M, auc, record_column
-from sibcl_fg.evaluate import read_run
+from sibcl_fg.eval.per_frame import read_run
 
 
 def features(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:

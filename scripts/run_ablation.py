@@ -42,7 +42,7 @@ def run(cmd: list[str]) -> None:
 def pooled(per_frame: list[Path]) -> dict:
     """Table I metrics over the frames of several per_frame.csv files."""
     from sibcl_fg.eval.metrics import POSITION_THRESHOLDS_M, YAW_THRESHOLDS_DEG, axis_stats
-    from sibcl_fg.evaluate import read_per_frame_csv
+    from sibcl_fg.eval.per_frame import read_per_frame_csv
 
     rows = [r for p in per_frame for r in read_per_frame_csv(p)]
 

@@ -29,7 +29,8 @@ from sibcl_fg.eval.confidence import (
     kept_fixes,
     record_errors,
 )
-from sibcl_fg.evaluate import metrics_of_records, read_run
+from sibcl_fg.eval.per_frame import read_run
+from sibcl_fg.eval.single_frame import metrics_of_records
 
 
 def _load(spec: str) -> tuple[str, list[dict]]:

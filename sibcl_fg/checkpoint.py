@@ -27,23 +27,27 @@ keys (with shapes) and the model config keys that differ from the checkpoint's.
 
 from __future__ import annotations
 
+import logging
 import random
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from sibcl_fg.config import to_dict
+from sibcl_fg.config import ConfigError, deep_merge, from_dict, to_dict
 from sibcl_fg.errors import CheckpointError
 from sibcl_fg.io import atomic_write_file
 
 FORMAT = "sibcl_fg.checkpoint/1"
 """The ``format`` tag of a checkpoint dict."""
 
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "sibcl_default.pt"
+"""The bundled default model, used when a command is given no checkpoint."""
 
+log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------- RNG states
@@ -269,6 +273,59 @@ def load_state_checked(
     return diffs
 
 
+# --------------------------------------------------------------------------- models
+def resolve_checkpoint(checkpoint: str | Path | None) -> Path:
+    """``checkpoint`` as given, else the bundled :data:`DEFAULT_CHECKPOINT`, else a
+    ``FileNotFoundError`` saying how to train one."""
+    if checkpoint is not None and str(checkpoint) != "":
+        return Path(checkpoint)
+    if DEFAULT_CHECKPOINT.is_file():
+        return DEFAULT_CHECKPOINT
+    raise FileNotFoundError(
+        f"no --checkpoint given and the bundled default model {DEFAULT_CHECKPOINT} does not "
+        "exist; train one with `sibcl-fg train --config configs/sibcl_light.yaml --out DIR` "
+        "and pass --checkpoint DIR/best.pt"
+    )
+
+
+def model_config_of(ckpt: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> Any:
+    """The ``ModelConfig`` of a checkpoint with ``overrides`` (nested keys) merged in;
+    :class:`CheckpointError` when the two do not make a valid config."""
+    from sibcl_fg.models import ModelConfig
+
+    merged = deep_merge(dict(ckpt["model_config"]), dict(overrides or {}))
+    try:
+        return from_dict(ModelConfig, merged, prefix="model")
+    except (ConfigError, TypeError) as err:
+        raise CheckpointError(f"model config of the checkpoint + overrides: {err}") from err
+
+
+def load_model(
+    ckpt: Mapping[str, Any],
+    overrides: Mapping[str, Any] | None = None,
+    *,
+    device: torch.device | str = "cpu",
+    factory: Callable[[Any], torch.nn.Module] | None = None,
+    source: str | Path = "checkpoint",
+    log_differences: bool = True,
+) -> tuple[torch.nn.Module, Any]:
+    """``(model, model config)``: the model built by ``factory`` (default ``SIBCLModel``) from
+    :func:`model_config_of` ``(ckpt, overrides)``, the checkpoint's weights loaded strictly
+    (:func:`load_state_checked`), in eval mode on ``device``. Config differences that leave
+    the weights fitting are logged (``log_differences``)."""
+    if factory is None:
+        from sibcl_fg.models import SIBCLModel
+
+        factory = SIBCLModel
+    model_cfg = model_config_of(ckpt, overrides)
+    model = factory(model_cfg)
+    diffs = load_state_checked(model, ckpt, model_cfg, source=source)
+    if diffs and log_differences:
+        log.info("model config differs from the checkpoint's: %s", "; ".join(diffs))
+    model.to(device).eval()
+    return model, model_cfg
+
+
 def model_from_checkpoint(
     path: str | Path,
     model_config: Any = None,
@@ -282,8 +339,6 @@ def model_from_checkpoint(
     Raises :class:`CheckpointError` for a file that is not a checkpoint, a ``model_config``
     stored in it that the current ``ModelConfig`` does not accept, or weights that do not fit.
     """
-    from sibcl_fg.config import ConfigError, from_dict
-
     ckpt = load_checkpoint(path, map_location=map_location)
     if factory is None or model_config is None:
         from sibcl_fg.models import ModelConfig, SIBCLModel
@@ -303,12 +358,16 @@ def model_from_checkpoint(
 
 
 __all__ = [
-    "model_from_checkpoint",
+    "DEFAULT_CHECKPOINT",
     "FORMAT",
     "CheckpointError",
     "config_differences",
     "load_checkpoint",
+    "load_model",
     "load_state_checked",
+    "model_config_of",
+    "model_from_checkpoint",
+    "resolve_checkpoint",
     "rng_state",
     "save_checkpoint",
     "set_rng_state",

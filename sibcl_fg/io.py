@@ -29,8 +29,10 @@ from sibcl_fg.errors import DataError
 
 log = logging.getLogger(__name__)
 
-FLOAT_FORMAT = "{:.6g}"
-"""Format of floats in every CSV the package writes (``nan`` for a missing value)."""
+FLOAT_FORMAT = "{:.12g}"
+"""Format of floats in every CSV the package writes (``nan`` for a missing value): 12
+significant digits keep WGS84 degrees to 1e-10 deg (1e-5 m) and every metre, second and
+float32 result exact enough to recompute statistics from the file."""
 
 
 def _umask() -> int:

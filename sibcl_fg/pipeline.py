@@ -723,7 +723,6 @@ def _refine(
 ) -> None:
     """One SIBCL refinement from ``st.prior``; fills ``st.fix``, ``fix_cov``, ``fix_failed``."""
     from sibcl_fg.data.sample import collate_samples
-    from sibcl_fg.evaluate import sample_to
 
     t0 = time.perf_counter()
     lat_p, lon_p, _ = frame.to_latlon(np.array([st.prior[0], st.prior[1]]))
@@ -745,7 +744,7 @@ def _refine(
         timestamp=fr.timestamp, ids={"key": key, "frame": fr.name}, cfg=cfg.sample,
         init_latlon_yaw=(float(lat_p), float(lon_p), float(st.prior[2])),
     )  # fmt: skip
-    batch = sample_to(collate_samples([sample]), device)
+    batch = collate_samples([sample]).to(device)
     timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
     pred = model.predict(batch, levels, _search_window(model, st, crop))
     timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3

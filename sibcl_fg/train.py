@@ -250,7 +250,7 @@ def _train(
         set_rng_state,
     )
     from sibcl_fg.data.registry import make_dataset, make_loader, set_epoch
-    from sibcl_fg.evaluate import metrics_of_records, run_frames, sample_to
+    from sibcl_fg.evaluate import metrics_of_records, run_frames
 
     t_start = time.perf_counter()
     if cfg.batch_size < 1:
@@ -405,7 +405,7 @@ def _train(
         loader = epoch_loader(epoch, batch_in_epoch)
         for batch in loader:
             t0 = time.perf_counter()
-            losses = net(sample_to(batch, device))
+            losses = net(batch.to(device))
             loss = losses["total"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -45,8 +45,6 @@ THIRD_PARTY_OWNERS = {"gtsam": "sibcl_fg.fusion", "kiss_icp": "sibcl_fg.odometry
 # refactoring empties this set: remove an entry together with the import (a stale entry fails
 # ``test_known_upward_imports_still_exist``); never add one.
 KNOWN_UPWARD = {
-    # eval (3) -> evaluate (5): frame figures reuse frame_errors and sample_to.
-    ("sibcl_fg/eval/frame_figures.py", "sibcl_fg.evaluate"),
     # eval (3) -> pipeline (5): reading a smooth run uses read_frames_csv.
     ("sibcl_fg/eval/runs.py", "sibcl_fg.pipeline"),
 }

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from sibcl_fg.checkpoint import save_checkpoint
-from sibcl_fg.evaluate import CSV_COLUMNS, read_per_frame_csv
+from sibcl_fg.eval.per_frame import CSV_COLUMNS, read_per_frame_csv
 
 REPO = Path(__file__).resolve().parents[1]
 ISSUE_KEYS = ["n_frames", "n_failed", "lateral", "longitudinal", "yaw", "runtime_ms"]
@@ -167,7 +167,7 @@ def test_split_offsets_are_used_regardless_of_seed(world_root, standin_ckpt, tmp
 def test_frame_errors_are_camera_axes(world_root):
     from sibcl_fg.data.registry import make_dataset
     from sibcl_fg.data.sample import collate_samples
-    from sibcl_fg.evaluate import frame_errors
+    from sibcl_fg.eval.metrics import frame_errors
     from sibcl_fg.geometry.map_pose import heading_of
 
     ds = make_dataset("kitti", {"root": world_root, "split": "test1", "layout": "tiles",
@@ -193,10 +193,13 @@ def test_frame_errors_are_camera_axes(world_root):
 
 
 def test_missing_checkpoint_is_a_clear_error(world_root, tmp_path, monkeypatch):
+    import sibcl_fg.checkpoint
     import sibcl_fg.evaluate as ev
     from sibcl_fg.checkpoint import CheckpointError
 
-    monkeypatch.setattr(ev, "DEFAULT_CHECKPOINT", tmp_path / "absent" / "sibcl_default.pt")
+    monkeypatch.setattr(
+        sibcl_fg.checkpoint, "DEFAULT_CHECKPOINT", tmp_path / "absent" / "sibcl_default.pt"
+    )
     with pytest.raises(FileNotFoundError, match="sibcl_default.pt"):
         ev.evaluate(world_root, world_root / "test1_files.txt", None, 0, tmp_path / "o")
     (tmp_path / "junk.pt").write_text("junk")

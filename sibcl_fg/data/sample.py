@@ -27,6 +27,7 @@ from sibcl_fg.geometry.camera import Camera
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.geometry.pose import Pose, euler_zyx_to_R
 from sibcl_fg.geometry.satellite import SatelliteProjection
+from sibcl_fg.geometry.wrapper import TensorWrapper
 
 
 @dataclass
@@ -63,6 +64,16 @@ class Sample:
         pose = self.pose_gt if pose is None else pose
         T_imu2enu = pose.to_se3(self.roll_pitch[..., 0], self.roll_pitch[..., 1], 0.0)
         return T_imu2enu @ self.T_cam2imu
+
+    def to(self, device: torch.device | str) -> Sample:
+        """A copy with every tensor and geometry wrapper on ``device`` (``ids`` shared)."""
+        kw = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor | TensorWrapper):
+                v = v.to(device)
+            kw[f.name] = v
+        return Sample(**kw)
 
 
 def _stack(values: list[Any]) -> Any:

@@ -63,14 +63,14 @@ def frame_figure_data(model: Any, sample: Any) -> dict[str, np.ndarray]:
     import torch
 
     from sibcl_fg.data.sample import collate_samples
-    from sibcl_fg.evaluate import frame_errors, sample_to
+    from sibcl_fg.eval.metrics import frame_errors
     from sibcl_fg.geometry.satellite import body_to_sat_uv
 
     try:
         device = next(model.parameters()).device
     except (StopIteration, AttributeError):
         device = torch.device("cpu")
-    batch = sample_to(collate_samples([sample]), device)
+    batch = collate_samples([sample]).to(device)
     pred = model.predict(batch)
 
     proj = batch.sat_proj

@@ -1,10 +1,12 @@
-"""The paper's localization metrics (SIBCL, Table I) from per-frame error arrays.
+"""The paper's localization metrics (SIBCL, Table I): per-frame errors and their statistics.
 
-Inputs are per-frame errors: ``lateral`` and ``longitudinal`` in metres (the components of the
-camera position error along the true camera's right and forward axes on the ground plane) and
-``yaw`` in degrees (wrapped heading difference). Signs do not matter: every statistic is taken
-on the absolute values. A non-finite error (a frame whose estimate is NaN) counts as an
-infinitely large error: it lowers the recalls and pushes the median up, it is never dropped.
+:func:`frame_errors` gives the per-frame errors of estimated poses against a batch's truth.
+The statistics take per-frame errors: ``lateral`` and ``longitudinal`` in metres (the
+components of the camera position error along the true camera's right and forward axes on the
+ground plane) and ``yaw`` in degrees (wrapped heading difference). Signs do not matter: every
+statistic is taken on the absolute values. A non-finite error (a frame whose estimate is NaN)
+counts as an infinitely large error: it lowers the recalls and pushes the median up, it is
+never dropped.
 
 * :func:`axis_stats`: median, mean, 90th percentile and recalls (percent of frames whose
   error is at most each threshold) of one axis.
@@ -20,15 +22,50 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch
+
+from sibcl_fg.geometry.map_pose import MapPose, heading_of, pose_errors
+
+if TYPE_CHECKING:
+    from sibcl_fg.data.sample import Sample
 
 POSITION_THRESHOLDS_M: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
 """Recall thresholds of the lateral and longitudinal errors (m), as in Table I."""
 YAW_THRESHOLDS_DEG: tuple[float, ...] = (1.0, 2.0, 4.0)
 """Recall thresholds of the yaw error (deg), as in Table I."""
 AXES: tuple[str, ...] = ("lateral", "longitudinal", "yaw")
+
+
+def frame_errors(batch: Sample, pose: torch.Tensor) -> dict[str, np.ndarray]:
+    """Signed per-frame errors of IMU poses ``pose`` (B, 3) (east, north, yaw rad) against the
+    batch's truth: ``lateral`` / ``longitudinal`` (m) = the camera position error along the true
+    camera's right / forward axes on the ground, ``yaw_deg`` = wrapped yaw difference (deg),
+    ``east`` / ``north`` (m) = the IMU position error in the map frame, ``heading_deg`` = the
+    true camera heading (deg, 0 = east, counter-clockwise)."""
+    gt = batch.pose_gt
+    est = MapPose(pose.detach().to(device=gt.device, dtype=gt.dtype).reshape(gt.data.shape))
+    T_gt = batch.T_cam2enu(gt)
+    T_est = batch.T_cam2enu(est)
+    heading = heading_of(T_gt.R, 2)
+    cam_gt = torch.cat([T_gt.t[..., :2], gt.yaw[..., None]], -1)
+    cam_est = torch.cat([T_est.t[..., :2], est.yaw[..., None]], -1)
+    err = pose_errors(cam_est, cam_gt, heading)
+    d_en = est.xy - gt.xy
+
+    def np1(t: torch.Tensor) -> np.ndarray:
+        return t.detach().cpu().double().numpy().reshape(-1)
+
+    return {
+        "lateral": np1(err["lateral"]),
+        "longitudinal": np1(err["longitudinal"]),
+        "yaw_deg": np1(err["yaw_deg"]),
+        "east": np1(d_en[..., 0]),
+        "north": np1(d_en[..., 1]),
+        "heading_deg": np1(torch.rad2deg(heading)),
+    }
 
 
 def threshold_key(t: float) -> str:
@@ -273,6 +310,7 @@ __all__ = [
     "AXES",
     "LOST_M",
     "bootstrap_ci",
+    "frame_errors",
     "signed_stats",
     "POSITION_THRESHOLDS_M",
     "TABLE_COLUMNS",

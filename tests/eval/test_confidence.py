@@ -17,7 +17,7 @@ from sibcl_fg.eval.confidence import (
     reliability_table,
 )
 from sibcl_fg.eval.metrics import bootstrap_ci, metrics_dict, signed_stats
-from sibcl_fg.evaluate import CSV_COLUMNS, per_frame_csv, read_run
+from sibcl_fg.eval.per_frame import CSV_COLUMNS, per_frame_csv, read_run
 
 
 def test_auc_ranks_and_ties() -> None:

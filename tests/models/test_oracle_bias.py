@@ -31,7 +31,7 @@ from sibcl_fg.data.kitti import KittiCVLConfig, KittiCVLDataset
 from sibcl_fg.data.sample import Sample, collate_samples
 from sibcl_fg.data.sampling import apply_offset
 from sibcl_fg.data.satmap import XyzTileMap
-from sibcl_fg.evaluate import frame_errors
+from sibcl_fg.eval.metrics import frame_errors
 from sibcl_fg.geometry.satellite import body_to_sat_uv
 from sibcl_fg.solver.lm import LevelInput, LMSolver, SolverConfig, bilinear_sample
 from sibcl_fg.solver.search import SearchConfig, pose_search
