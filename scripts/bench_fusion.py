@@ -42,6 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.eval.trajectory import distance_travelled, drift_line
 from sibcl_fg.fusion import (
     FusionConfig,
     OnlineSmoother,
@@ -141,15 +142,15 @@ def kiss_like_drift(rng: np.random.Generator) -> OdomDriftModel:
 # ---- metrics ---------------------------------------------------------------------------------
 def distance_m(T_gt: np.ndarray) -> np.ndarray:
     """Distance travelled (N,) from the first frame."""
-    step = np.hypot(*np.diff(T_gt[:, :2], axis=0).T)
-    return np.concatenate([[0.0], np.cumsum(step)])
+    return distance_travelled(T_gt[:, :2])
 
 
 def stats(T_est: np.ndarray, T_gt: np.ndarray, dist: np.ndarray) -> dict[str, float]:
     """ATE RMSE / median (m), error slope vs distance (m per 100 m), median |yaw| (deg)."""
     e = position_errors_m(T_est, T_gt)
     ok = np.isfinite(e)
-    slope = np.polyfit(dist[ok], e[ok], 1)[0] * 100.0 if ok.sum() > 2 else float("nan")
+    slope = drift_line(dist[ok], e[ok])[0] if ok.sum() > 2 else None
+    slope = float("nan") if slope is None else slope
     return {
         "ate_rmse_m": round(float(np.sqrt(np.mean(e[ok] ** 2))), 4),
         "ate_median_m": round(float(np.median(e[ok])), 4),

@@ -1,4 +1,4 @@
-"""KISS-ICP drift on generated drives, one per town style (issue: synthetic world).
+"""KISS-ICP drift on generated drives of the synthetic world, one per town style.
 
 Prints JSON: per style the path length, the end-point drift and the KITTI-style relative
 translation error (mean over all sub-paths of 100 m, in % of their length).
@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from sibcl_fg.data.calib import KittiCalib
+from sibcl_fg.eval.trajectory import distance_travelled, position_errors, rpe
 from sibcl_fg.odometry.kiss import KissOdometry
 from sibcl_fg.synth.drives import DriveConfig, generate_drives
 from sibcl_fg.synth.export import moving_cars_at
@@ -25,19 +26,10 @@ from sibcl_fg.synth.world import TOWN_STYLES, TownConfig
 
 
 def relative_translation_error(T_gt: np.ndarray, T_est: np.ndarray, seg_m: float) -> float:
-    """KITTI-style t_rel: mean ||err|| / seg_m over sub-paths of length seg_m, in %."""
-    steps = np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)
-    dist = np.concatenate([[0.0], np.cumsum(steps)])
-    errs = []
-    for i in range(0, len(T_gt), 5):
-        j = int(np.searchsorted(dist, dist[i] + seg_m))
-        if j >= len(T_gt):
-            break
-        d_gt = np.linalg.inv(T_gt[i]) @ T_gt[j]
-        d_est = np.linalg.inv(T_est[i]) @ T_est[j]
-        e = np.linalg.inv(d_est) @ d_gt
-        errs.append(np.linalg.norm(e[:3, 3]) / seg_m)
-    return float(100 * np.mean(errs)) if errs else float("nan")
+    """KITTI-style t_rel: mean ||err|| / seg_m over sub-paths of length seg_m from every 5th
+    frame, in % (:func:`sibcl_fg.eval.trajectory.rpe`; NaN when the drive is shorter)."""
+    t_rel = rpe(T_gt, T_est, delta_m=seg_m, step=5)["t_rel_percent"]
+    return float("nan") if t_rel is None else float(t_rel)
 
 
 def run_style(style: str, seed: int, frames: int, size_m: float) -> dict:
@@ -72,9 +64,8 @@ def run_style(style: str, seed: int, frames: int, size_m: float) -> dict:
     T_gt = np.stack(T_gt)
     T_gt = np.linalg.inv(T_gt[0]) @ T_gt
     T_est = np.stack(T_est)
-    steps = np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)
-    length = float(steps.sum())
-    end_err = float(np.linalg.norm(T_est[-1, :3, 3] - T_gt[-1, :3, 3]))
+    length = float(distance_travelled(T_gt[:, :3, 3])[-1])
+    end_err = float(position_errors(T_gt[-1:, :3, 3], T_est[-1:, :3, 3])[0])
     return {
         "frames": frames,
         "path_m": round(length, 1),

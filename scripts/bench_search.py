@@ -24,15 +24,16 @@ import time
 
 import torch
 
+from sibcl_fg.geometry.map_pose import position_error, yaw_error
 from sibcl_fg.solver import LMSolver, SolverConfig
 from sibcl_fg.solver.analytic import make_scene
 from sibcl_fg.solver.search import SearchConfig, pose_search
 
 
 def _errors(pose: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
-    d = (pose - gt).double()
-    pos = d[:, :2].norm(dim=-1)
-    yaw = torch.rad2deg(torch.atan2(torch.sin(d[:, 2]), torch.cos(d[:, 2]))).abs()
+    pose, gt = pose.double(), gt.double()
+    pos = position_error(pose, gt)
+    yaw = torch.rad2deg(yaw_error(pose, gt)).abs()
     return {"position_median_m": float(pos.median()), "position_max_m": float(pos.max()),
             "yaw_median_deg": float(yaw.median())}  # fmt: skip
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sibcl_fg.geometry.map_pose import position_error, yaw_error
+
 from .noise import body_to_world_cov
 from .se2 import between, dead_reckon, expmap, wrap_rad
 
@@ -107,10 +109,10 @@ def draw_fixes(
 
 
 def position_errors_m(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
-    """Euclidean position errors (N,) in m."""
-    return np.hypot(T_est[:, 0] - T_gt[:, 0], T_est[:, 1] - T_gt[:, 1])
+    """Euclidean position errors (N,) in m (:func:`sibcl_fg.geometry.map_pose.position_error`)."""
+    return position_error(np.asarray(T_est), np.asarray(T_gt))
 
 
 def yaw_errors_rad(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
-    """Wrapped yaw errors (N,) in rad."""
-    return wrap_rad(T_est[:, 2] - T_gt[:, 2])
+    """Wrapped yaw errors (N,) in rad (:func:`sibcl_fg.geometry.map_pose.yaw_error`)."""
+    return yaw_error(np.asarray(T_est), np.asarray(T_gt))

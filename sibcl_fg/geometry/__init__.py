@@ -10,7 +10,14 @@ from sibcl_fg.geometry.geodesy import (
     oxts_to_poses,
     pixel_to_latlon,
 )
-from sibcl_fg.geometry.map_pose import MapPose, heading_of, lateral_longitudinal, pose_errors
+from sibcl_fg.geometry.map_pose import (
+    MapPose,
+    heading_of,
+    lateral_longitudinal,
+    pose_errors,
+    position_error,
+    yaw_error,
+)
 from sibcl_fg.geometry.pose import Pose, wrap_angle
 from sibcl_fg.geometry.satellite import J_uv_pose, SatelliteProjection, body_to_sat_uv
 from sibcl_fg.geometry.wrapper import TensorWrapper
@@ -32,5 +39,7 @@ __all__ = [
     "oxts_to_poses",
     "pixel_to_latlon",
     "pose_errors",
+    "position_error",
     "wrap_angle",
+    "yaw_error",
 ]

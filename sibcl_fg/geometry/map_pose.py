@@ -168,6 +168,24 @@ def _pose_array(p: Any) -> Any:
     return p.data if isinstance(p, MapPose) else p
 
 
+def position_error(est: Any, gt: Any) -> Any:
+    """Ground-plane distance (...) in m between the positions of map poses ``est`` and ``gt``
+    (:class:`MapPose` or arrays (..., >= 2) starting with east, north). Torch if any input is
+    torch / MapPose, numpy otherwise."""
+    e, g = _common(_pose_array(est), _pose_array(gt))
+    d = e[..., :2] - g[..., :2]
+    hypot = torch.hypot if isinstance(d, torch.Tensor) else np.hypot
+    return hypot(d[..., 0], d[..., 1])
+
+
+def yaw_error(est: Any, gt: Any) -> Any:
+    """Wrapped yaw difference ``est - gt`` (...) in rad, in (-pi, pi], of map poses
+    (:class:`MapPose` or arrays (..., 3)). Torch if any input is torch / MapPose, numpy
+    otherwise."""
+    e, g = _common(_pose_array(est), _pose_array(gt))
+    return wrap_angle(e[..., 2] - g[..., 2])
+
+
 def pose_errors(est: Any, gt: Any, heading_gt: ArrayLike | None = None) -> dict[str, Any]:
     """Signed errors of estimated vs. ground-truth map poses (take ``abs`` for the paper's stats).
 
@@ -185,6 +203,6 @@ def pose_errors(est: Any, gt: Any, heading_gt: ArrayLike | None = None) -> dict[
     e, g = inputs[0], inputs[1]
     heading = inputs[2] if heading_gt is not None else g[..., 2]
     lat, lon = lateral_longitudinal(e[..., :2] - g[..., :2], heading)
-    dyaw = wrap_angle(e[..., 2] - g[..., 2])
+    dyaw = yaw_error(e, g)
     yaw_deg = torch.rad2deg(dyaw) if isinstance(dyaw, torch.Tensor) else np.degrees(dyaw)
     return {"lateral": lat, "longitudinal": lon, "yaw_deg": yaw_deg}
