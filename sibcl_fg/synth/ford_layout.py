@@ -67,14 +67,11 @@ Every file is written atomically and is a pure function of the arguments (same b
 
 from __future__ import annotations
 
-import datetime as _dt
-import io
 import json
-import math
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -88,119 +85,32 @@ from sibcl_fg.geometry.geodesy import (
 )
 from sibcl_fg.io import atomic_write_bytes, atomic_write_text
 from sibcl_fg.synth.export import moving_cars_at, png_bytes
+from sibcl_fg.synth.ford_format import (
+    FORD_K,
+    LIDAR_ABOVE_IMU_M,
+    SAT_SCALE,
+    SAT_SIZE_PX,
+    SAT_ZOOM,
+    T_FRD2FLU,
+    default_cam2body,
+    ford_frame,
+    log_date_posix,
+    matrix_to_quaternion,
+    npy_bytes,
+    pcd_bytes,
+    satellite_image_name,
+)
 from sibcl_fg.synth.satellite_sim import SatMosaic
 from sibcl_fg.synth.world import Town
 
-FORD_ORIGIN = (42.30, -83.23, 180.0)
-"""A Ford-like local frame origin (lat deg, lon deg, alt m): Dearborn, Michigan."""
-FORD_K = np.array([[950.0, 0.0, 827.5], [0.0, 950.0, 429.5], [0.0, 0.0, 1.0]])
-"""Ford-like front-left intrinsics at 1656 x 860 (~82 deg horizontal field of view); made up for
-the fixture, not Ford's calibration."""
-SAT_ZOOM = 18
-SAT_SCALE = 2
-SAT_SIZE_PX = 1280  # 640 x 640 at scale 2
-LIDAR_ABOVE_IMU_M = 0.8  # m, the survey scanner above the IMU (1.73 m above the road)
-_DAY_START_S = 10 * 3600
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-# Camera optical frame (x right, y down, z forward) -> FRD body axes (x fwd, y right, z down).
-_R_OPTICAL2FRD = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-# FRD body -> FLU body (the synthetic IMU / OXTS axes): a 180 deg rotation about x.
-T_FRD2FLU = np.diag([1.0, -1.0, -1.0, 1.0])
-
-
-def default_cam2body() -> np.ndarray:
-    """A Ford-like ``T_cam2body`` (4x4): the front-left camera 1.0 m ahead of the body origin,
-    0.4 m left, 0.7 m up (1.63 m above the road), yawed 1.5 deg left and pitched 2 deg down."""
-    R = _rot_z(math.radians(-1.5)) @ _rot_y(math.radians(-2.0)) @ _R_OPTICAL2FRD
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = [1.0, -0.4, -0.7]
-    return T
-
-
-def matrix_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(w, x, y, z)`` (w >= 0) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, np.float64)
-    tr = float(np.trace(R))
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        v = [0.0, 0.0, 0.0]
-        v[i] = 0.25 * s
-        v[j] = (R[j, i] + R[i, j]) / s
-        v[k] = (R[k, i] + R[i, k]) / s
-        q = ((R[k, j] - R[j, k]) / s, v[0], v[1], v[2])
-    q = np.asarray(q) / np.linalg.norm(q)
-    q = -q if q[0] < 0 else q
-    return float(q[0]), float(q[1]), float(q[2]), float(q[3])
-
-
-def ford_frame(alt0: float = FORD_ORIGIN[2]) -> LocalFrame:
-    """The synthetic world's local frame at the Ford-like origin (42.30 N, 83.23 W)."""
-    return LocalFrame(FORD_ORIGIN[0], FORD_ORIGIN[1], alt0)
-
-
-def log_date_posix(log_id: str) -> float:
-    """POSIX seconds of ``<log date> 10:00:00 UTC`` for a log id ``YYYY-MM-DD-V2-LogN``."""
-    try:
-        day = _dt.datetime.strptime(log_id[:10], "%Y-%m-%d").replace(tzinfo=_dt.timezone.utc)
-    except ValueError as err:
-        raise ValueError(f"log id {log_id!r}: expected 'YYYY-MM-DD-V2-LogN'") from err
-    return day.timestamp() + _DAY_START_S
-
-
-def satellite_image_name(k: int, lat: float, lon: float) -> str:
-    """SIBCL's satellite file name (``downloading_satellite_images.py``)."""
-    return (
-        f"satellite_{k}_lat_{float(lat)!r}_long_{float(lon)!r}_zoom_{SAT_ZOOM}"
-        f"_size_{SAT_SIZE_PX // SAT_SCALE}x{SAT_SIZE_PX // SAT_SCALE}_scale_{SAT_SCALE}.png"
-    )
-
-
-def _npy_bytes(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a), allow_pickle=False)
-    return buf.getvalue()
-
-
-def pcd_bytes(xyz: np.ndarray, label: np.ndarray | None = None) -> bytes:
-    """A binary PCD v0.7 file of float32 ``x y z`` (and uint32 ``label``) points."""
-    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
-    n = len(xyz)
-    names, dtypes = ["x", "y", "z"], [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if label is not None:
-        names.append("label")
-        dtypes.append(("label", "<u4"))
-    rec = np.zeros(n, dtype=np.dtype(dtypes))
-    rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    if label is not None:
-        rec["label"] = np.asarray(label).reshape(-1)
-    k = len(names)
-    header = (
-        "# .PCD v0.7 - Point Cloud Data file format\n"
-        "VERSION 0.7\n"
-        f"FIELDS {' '.join(names)}\n"
-        f"SIZE {' '.join(['4'] * k)}\n"
-        f"TYPE {' '.join(['F', 'F', 'F', 'U'][:k])}\n"
-        f"COUNT {' '.join(['1'] * k)}\n"
-        f"WIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA binary\n"
-    )
-    return header.encode("ascii") + rec.tobytes()
+__all__ = [
+    "FordFixture",
+    "FordFixtureOptions",
+    "ford_frame",
+    "pcd_bytes",
+    "survey_map",
+    "write_ford_fixture",
+]
 
 
 # --------------------------------------------------------------------------- options, result
@@ -337,6 +247,15 @@ def _visible(
 
 
 # --------------------------------------------------------------------------- the writer
+class _SatImages(NamedTuple):
+    """The satellite images written and the frame pairing."""
+
+    centres: np.ndarray  # (K, 3) lat, lon, alt
+    names: list[str]
+    origins: list[list[int]]  # global pixel of each image's top-left pixel
+    pair: np.ndarray  # (N,) the nearest image of each frame
+
+
 def write_ford_fixture(
     out_root: str | Path,
     town: Town,
@@ -358,7 +277,6 @@ def write_ford_fixture(
     docstring for the layout and its conventions. An existing ``<out_root>/<log>`` folder is
     an error (stale files would mix in) unless ``overwrite``, which deletes it first.
     """
-    from sibcl_fg.synth.camera_sim import render_camera
     from sibcl_fg.synth.scene import SceneCaster
 
     opts = options or FordFixtureOptions()
@@ -368,7 +286,6 @@ def write_ford_fixture(
         )
     out_root = Path(out_root)
     log_dir = out_root / opts.log_id
-    info = log_dir / "info_files"
     if log_dir.exists():
         if not overwrite:
             raise FileExistsError(f"{log_dir}: exists; write the fixture into a fresh folder "
@@ -382,10 +299,40 @@ def write_ford_fixture(
     times = np.asarray(drive.timestamps_s, np.float64)[:n]
     T_imu = np.asarray(drive.T_imu2enu, np.float64).reshape(-1, 4, 4)[:n]
     T_c2b = default_cam2body() if T_cam2body is None else np.asarray(T_cam2body, np.float64)
+    K, size = _write_calibration(out_root / "V2", T_c2b, float(opts.image_scale))
+    gps, rpy_ned, names = _ground_truth(T_imu, times, frame, opts.log_id)
+    sats = _write_satellite_images(log_dir, T_imu, frame, sat, opts)
+    _write_info_files(log_dir / "info_files", opts, names, gps, rpy_ned, sats)
     T_cam2imu = T_FRD2FLU @ T_c2b
+    n_points = _write_frames(
+        log_dir, town, drive, caster, opts, times, T_imu, T_cam2imu, K, size, names
+    )
+    fx = FordFixture(
+        root=out_root,
+        log_id=opts.log_id,
+        names=names,
+        T_imu2enu=T_imu,
+        T_cam2body=T_c2b,
+        K=K,
+        image_size=size,
+        gps=gps,
+        rpy_ned_deg=rpy_ned,
+        sat_centers=sats.centres,
+        sat_names=sats.names,
+        sat_origin_px=np.asarray(sats.origins, np.int64),
+        pair=sats.pair,
+        n_points=n_points,
+        frame=frame,
+    )
+    _write_fixture_json(fx, opts)
+    return fx
 
-    # ---- calibration
-    s = float(opts.image_scale)
+
+def _write_calibration(
+    calib_dir: Path, T_c2b: np.ndarray, s: float
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """The camera_info and camera -> body yaml files; returns K and (w, h) of the images (the
+    real camera's size scaled by ``s``, K scaled alike in the pixel-centre convention)."""
     w, h = (round(FORD_IMAGE_SIZE[0] * s), round(FORD_IMAGE_SIZE[1] * s))
     K = FORD_K.copy()
     K[:2, :2] *= s
@@ -409,24 +356,34 @@ def write_ford_fixture(
             "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
         },
     }
-    calib_dir = out_root / "V2"
     atomic_write_text(calib_dir / "cameraFrontLeftIntrinsics.yaml", yaml.safe_dump(intr))
     atomic_write_text(calib_dir / "cameraFrontLeft_body.yaml", yaml.safe_dump(extr))
+    return K, (w, h)
 
-    # ---- ground truth in Ford's conventions
+
+def _ground_truth(
+    T_imu: np.ndarray, times: np.ndarray, frame: LocalFrame, log_id: str
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """In Ford's conventions: GPS (N, 3) lat, lon, alt; roll, pitch, heading (N, 3) deg NED;
+    the frames' image names (microsecond timestamps)."""
     lat, lon, alt, roll, pitch, yaw = (np.asarray(v) for v in poses_to_oxts_latlon(T_imu, frame))
     heading = (90.0 - np.degrees(yaw) + 180.0) % 360.0 - 180.0
     rpy_ned = np.stack([np.degrees(roll), -np.degrees(pitch), heading], -1)
     gps = np.stack([lat, lon, alt], -1)
-    t0 = log_date_posix(opts.log_id)
+    t0 = log_date_posix(log_id)
     stamps = [int(round((t0 + float(t)) * 1e6)) for t in times]
-    if len(set(stamps)) != n:
+    if len(set(stamps)) != len(times):
         raise ValueError("write_ford_fixture: two frames share one microsecond timestamp")
-    names = [f"{st}.png" for st in stamps]
+    return gps, rpy_ned, [f"{st}.png" for st in stamps]
 
-    # ---- satellite images: centres near every sat_every-th frame, snapped to pixel corners
+
+def _write_satellite_images(
+    log_dir: Path, T_imu: np.ndarray, frame: LocalFrame, sat: SatMosaic, opts: FordFixtureOptions
+) -> _SatImages:
+    """Satellite images centred near every ``sat_every``-th frame, snapped to pixel corners,
+    and each frame paired with the nearest centre."""
     rng = np.random.default_rng([int(opts.seed), 301])
-    picks = list(range(0, n, max(int(opts.sat_every), 1)))
+    picks = list(range(0, len(T_imu), max(int(opts.sat_every), 1)))
     centres, sat_names, origins = [], [], []
     for k, i in enumerate(picks):
         jitter = rng.uniform(-opts.sat_jitter_m, opts.sat_jitter_m, 2)
@@ -447,7 +404,18 @@ def write_ford_fixture(
     c_local = np.asarray(frame.to_local(centres_a[:, 0], centres_a[:, 1]))[:, :2]
     dist = np.linalg.norm(T_imu[:, None, :2, 3] - c_local[None], axis=-1)
     pair = np.argmin(dist, axis=1).astype(np.int64)
+    return _SatImages(centres_a, sat_names, origins, pair)
 
+
+def _write_info_files(
+    info: Path,
+    opts: FordFixtureOptions,
+    names: list[str],
+    gps: np.ndarray,
+    rpy_ned: np.ndarray,
+    sats: _SatImages,
+) -> None:
+    """``info_files/``: the image name list and the ground-truth and pairing arrays."""
     atomic_write_text(
         info / f"{opts.log_id}-FL-names.txt", opts.names_header + "\n" + "\n".join(names) + "\n"
     )
@@ -456,17 +424,37 @@ def write_ford_fixture(
         ("groundview_rolls_pose_gt.npy", rpy_ned[:, 0]),
         ("groundview_pitchs_pose_gt.npy", rpy_ned[:, 1]),
         ("groundview_yaws_pose_gt.npy", rpy_ned[:, 2]),
-        ("groundview_satellite_pair.npy", pair),
-        ("satellite_gps_center.npy", centres_a),
+        ("groundview_satellite_pair.npy", sats.pair),
+        ("satellite_gps_center.npy", sats.centres),
     ):
-        atomic_write_bytes(info / fname, _npy_bytes(arr))
+        atomic_write_bytes(info / fname, npy_bytes(arr))
 
-    # ---- the prior map, then per frame: image and the map points the camera sees
+
+def _write_frames(
+    log_dir: Path,
+    town: Town,
+    drive: Any,
+    caster: Any,
+    opts: FordFixtureOptions,
+    times: np.ndarray,
+    T_imu: np.ndarray,
+    T_cam2imu: np.ndarray,
+    K: np.ndarray,
+    size: tuple[int, int],
+    names: list[str],
+) -> list[int]:
+    """The prior map, then per frame the image and the map points the camera sees; returns
+    the number of points written per frame."""
+    from sibcl_fg.synth.camera_sim import render_camera
+
     map_xyz, map_cls = survey_map(
-        caster, _survey_viewpoints(drive, opts, n), opts, np.random.default_rng([opts.seed, 302])
+        caster,
+        _survey_viewpoints(drive, opts, len(times)),
+        opts,
+        np.random.default_rng([opts.seed, 302]),
     )
     n_points = []
-    for i in range(n):
+    for i, name in enumerate(names):
         T_cam2enu = T_imu[i] @ T_cam2imu
         dyn = moving_cars_at(town, drive, float(times[i]), opts.ego_clearance_m)
         image, _ = render_camera(
@@ -474,51 +462,37 @@ def write_ford_fixture(
             town,
             T_cam2enu,
             K,
-            (w, h),
+            size,
             sun_dir_enu=np.asarray(opts.sun_dir_enu, np.float64),
             rng=np.random.default_rng([opts.seed, 303, i]),
             dynamic=dyn,
         )
-        atomic_write_bytes(log_dir / f"{opts.log_id}-FL" / names[i], png_bytes(image))
+        atomic_write_bytes(log_dir / f"{opts.log_id}-FL" / name, png_bytes(image))
         T_enu2cam = np.linalg.inv(T_cam2enu)
         p_cam = map_xyz @ T_enu2cam[:3, :3].T + T_enu2cam[:3, 3]
-        keep = _visible(p_cam, map_xyz, K, (w, h), caster, T_cam2enu[:3, 3], dyn, opts)
+        keep = _visible(p_cam, map_xyz, K, size, caster, T_cam2enu[:3, 3], dyn, opts)
         atomic_write_bytes(
-            log_dir / "pcd" / (names[i][: -len(".png")] + ".pcd"),
-            pcd_bytes(p_cam[keep], map_cls[keep]),
+            log_dir / "pcd" / (name[: -len(".png")] + ".pcd"), pcd_bytes(p_cam[keep], map_cls[keep])
         )
         n_points.append(int(keep.sum()))
+    return n_points
 
-    fx = FordFixture(
-        root=out_root,
-        log_id=opts.log_id,
-        names=names,
-        T_imu2enu=T_imu,
-        T_cam2body=T_c2b,
-        K=K,
-        image_size=(w, h),
-        gps=gps,
-        rpy_ned_deg=rpy_ned,
-        sat_centers=centres_a,
-        sat_names=sat_names,
-        sat_origin_px=np.asarray(origins, np.int64),
-        pair=pair,
-        n_points=n_points,
-        frame=frame,
-    )
+
+def _write_fixture_json(fx: FordFixture, opts: FordFixtureOptions) -> None:
+    """``ford_fixture.json``: the fixture's own truth (not a Ford file)."""
+    frame = fx.frame
     doc = {
         "generator": "sibcl_fg.synth.ford_layout",
         "log_id": opts.log_id,
         "local_frame": {"lat0_deg": frame.lat0, "lon0_deg": frame.lon0, "alt0_m": frame.alt0},
-        "names": names,
-        "T_imu2enu": T_imu.tolist(),
-        "T_cam2body": T_c2b.tolist(),
-        "image_size": [w, h],
-        "K": K.tolist(),
-        "satellite": {"names": sat_names, "origin_px": fx.sat_origin_px.tolist()},
-        "pair": pair.tolist(),
-        "n_points": n_points,
+        "names": fx.names,
+        "T_imu2enu": fx.T_imu2enu.tolist(),
+        "T_cam2body": fx.T_cam2body.tolist(),
+        "image_size": list(fx.image_size),
+        "K": fx.K.tolist(),
+        "satellite": {"names": fx.sat_names, "origin_px": fx.sat_origin_px.tolist()},
+        "pair": fx.pair.tolist(),
+        "n_points": fx.n_points,
         "options": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(opts).items()},
     }
-    atomic_write_text(out_root / "ford_fixture.json", json.dumps(doc, indent=1) + "\n")
-    return fx
+    atomic_write_text(fx.root / "ford_fixture.json", json.dumps(doc, indent=1) + "\n")
