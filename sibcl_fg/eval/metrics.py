@@ -10,7 +10,7 @@ never dropped.
 
 * :func:`axis_stats`: median, mean, 90th percentile and recalls (percent of frames whose
   error is at most each threshold) of one axis.
-* :func:`metrics_dict`: the ``metrics.json`` document of ``sibcl-fg evaluate``, in the issue's
+* :func:`metrics_dict`: the ``metrics.json`` document of ``sibcl-fg evaluate``, in the required
   exact shape (``n_frames``, ``n_failed``, ``lateral``, ``longitudinal``, ``yaw``,
   ``runtime_ms``) plus extras under other top-level keys (``p90``, ``mean``, ``initial``,
   ``improvement_p90``).
@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from sibcl_fg.eval import report
 from sibcl_fg.geometry.map_pose import MapPose, heading_of, pose_errors
 
 if TYPE_CHECKING:
@@ -157,8 +158,45 @@ def _thresholds(axis: str) -> tuple[float, ...]:
     return YAW_THRESHOLDS_DEG if axis == "yaw" else POSITION_THRESHOLDS_M
 
 
-def _issue_shape(stats: Mapping[str, Any]) -> dict[str, Any]:
+def _required_shape(stats: Mapping[str, Any]) -> dict[str, Any]:
     return {"median": stats["median"], "recall": dict(stats["recall"])}
+
+
+def _mean_ms(x: Any) -> float | None:
+    """Mean of the finite per-frame run times (None when not given or none is finite)."""
+    if x is None:
+        return None
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    a = a[np.isfinite(a)]
+    return _num(a.mean()) if a.size else None
+
+
+def _count_failed(failed: Any, n: int) -> int:
+    if failed is None:
+        return 0
+    f = np.asarray(failed, dtype=bool).reshape(-1)
+    if f.size != n:
+        raise ValueError(f"failed has {f.size} entries for {n} frames")
+    return int(np.count_nonzero(f))
+
+
+def _initial_block(
+    initial: Mapping[str, Any], final_stats: Mapping[str, Mapping[str, Any]], n: int
+) -> tuple[dict[str, Any], dict[str, float | None]]:
+    """``initial`` (the prior's statistics, without ``max``) and ``improvement_p90`` (initial
+    p90 / final p90 per axis) of :func:`metrics_dict`."""
+    init_stats = {axis: axis_stats(initial[axis], _thresholds(axis)) for axis in AXES}
+    for axis, s in init_stats.items():
+        if len(_abs_errors(initial[axis])) != n:
+            raise ValueError(f"init_{axis} has {len(_abs_errors(initial[axis]))} entries "
+                             f"for {n} frames")  # fmt: skip
+        del s["max"]
+    ratio = {}
+    for axis in AXES:
+        p_init, p_final = init_stats[axis]["p90"], final_stats[axis]["p90"]
+        ok = p_init is not None and p_final is not None and p_final > 0
+        ratio[axis] = _num(p_init / p_final) if ok else None
+    return init_stats, ratio
 
 
 def metrics_dict(
@@ -179,9 +217,9 @@ def metrics_dict(
     statistics with whatever pose the solver returned); ``gafe_ms`` / ``lm_ms`` are per-frame
     run times, averaged into ``runtime_ms`` (None when not given); ``init_*`` are the errors of
     the initial poses, summarised under ``initial`` with ``improvement_p90`` = initial p90 /
-    final p90 per axis (the issue's goal: >= 3 on every axis).
+    final p90 per axis (the goal: >= 3 on every axis).
 
-    Shape (the issue's keys first, then the extras)::
+    Shape (the required keys first, then the extras)::
 
         {"n_frames": int, "n_failed": int,
          "lateral": {"median": m, "recall": {"0.25": %, "0.5": %, "1": %, "2": %}},
@@ -195,28 +233,14 @@ def metrics_dict(
     n = sizes["lateral"]
     if len(set(sizes.values())) != 1:
         raise ValueError(f"per-frame arrays differ in length: {sizes}")
-    if failed is None:
-        n_failed = 0
-    else:
-        f = np.asarray(failed, dtype=bool).reshape(-1)
-        if f.size != n:
-            raise ValueError(f"failed has {f.size} entries for {n} frames")
-        n_failed = int(np.count_nonzero(f))
+    n_failed = _count_failed(failed, n)
     stats = {axis: axis_stats(final[axis], _thresholds(axis)) for axis in AXES}
-
-    def _mean_ms(x: Any) -> float | None:
-        if x is None:
-            return None
-        a = np.asarray(x, dtype=np.float64).reshape(-1)
-        a = a[np.isfinite(a)]
-        return _num(a.mean()) if a.size else None
-
     out: dict[str, Any] = {
         "n_frames": int(n),
         "n_failed": n_failed,
-        "lateral": _issue_shape(stats["lateral"]),
-        "longitudinal": _issue_shape(stats["longitudinal"]),
-        "yaw": _issue_shape(stats["yaw"]),
+        "lateral": _required_shape(stats["lateral"]),
+        "longitudinal": _required_shape(stats["longitudinal"]),
+        "yaw": _required_shape(stats["yaw"]),
         "runtime_ms": {"gafe": _mean_ms(gafe_ms), "lm": _mean_ms(lm_ms)},
         "p90": {axis: stats[axis]["p90"] for axis in AXES},
         "mean": {axis: stats[axis]["mean"] for axis in AXES},
@@ -231,19 +255,7 @@ def metrics_dict(
     out["position_median_m"] = _num(np.median(pos)) if pos.size else None
     initial = {"lateral": init_lateral, "longitudinal": init_longitudinal, "yaw": init_yaw_deg}
     if all(v is not None for v in initial.values()):
-        init_stats = {axis: axis_stats(initial[axis], _thresholds(axis)) for axis in AXES}
-        for axis, s in init_stats.items():
-            if len(_abs_errors(initial[axis])) != n:
-                raise ValueError(f"init_{axis} has {len(_abs_errors(initial[axis]))} entries "
-                                 f"for {n} frames")  # fmt: skip
-            del s["max"]
-        out["initial"] = init_stats
-        ratio = {}
-        for axis in AXES:
-            p_init, p_final = init_stats[axis]["p90"], stats[axis]["p90"]
-            ok = p_init is not None and p_final is not None and p_final > 0
-            ratio[axis] = _num(p_init / p_final) if ok else None
-        out["improvement_p90"] = ratio
+        out["initial"], out["improvement_p90"] = _initial_block(initial, stats, n)
     return out
 
 
@@ -287,23 +299,14 @@ def table_row(metrics: Mapping[str, Any], name: str = "SIBCL (ours)") -> str:
     return "| " + " | ".join([name, *table_cells(metrics)]) + " |"
 
 
-def print_table(rows: Mapping[str, Mapping[str, Any]], title: str = "Table I", console=None):
-    """Print ``{name: metrics_dict}`` as a rich table (returns the rich Table)."""
-    from rich.console import Console
-    from rich.table import Table
-
-    table = Table(title=title)
-    table.add_column("method")
-    for axis, col in TABLE_COLUMNS:
-        table.add_column(_column_label(axis, col), justify="right")
-    for name, m in rows.items():
-        table.add_row(name, *table_cells(m))
-    if console is None:
-        console = Console()
-        if not console.is_terminal:  # a log file or a pipe: do not squeeze the 15 columns
-            console = Console(width=max(console.width, 170))
-    console.print(table)
-    return table
+def print_table(
+    rows: Mapping[str, Mapping[str, Any]], title: str = "Table I", console: Any = None
+) -> Any:
+    """Print ``{name: metrics_dict}`` as a rich Table I (returns the rich Table;
+    :func:`sibcl_fg.eval.report.print_table`)."""
+    header = ["method", *(_column_label(a, c) for a, c in TABLE_COLUMNS)]
+    cells = [[name, *table_cells(m)] for name, m in rows.items()]
+    return report.print_table(title, header, cells, console=console)
 
 
 __all__ = [

@@ -105,6 +105,82 @@ def _ellipse_polygons(
     return centres[:, None, :] + np.einsum("kij,kj,mj->kmi", vecs, radii, circle)
 
 
+def _draw_mosaic(
+    ax: Any, mosaic: np.ndarray, mosaic_extent_m: tuple[float, float, float, float] | None
+) -> None:
+    """The north-up satellite mosaic under the trajectories."""
+    if mosaic_extent_m is None:
+        raise ValueError("mosaic given without mosaic_extent_m")
+    e0, e1, n0, n1 = (float(v) for v in mosaic_extent_m)
+    # origin "upper" + extent (left, right, bottom, top): row 0 is the northern edge
+    img = _image(mosaic, "mosaic")
+    ax.imshow(
+        img,
+        extent=(e0, e1, n0, n1),
+        origin="upper",
+        interpolation="bilinear",
+        cmap="gray" if img.ndim == 2 else None,
+        zorder=0,
+    )
+
+
+def _draw_tracks(
+    ax: Any, tracks: Mapping[str, np.ndarray], colours: Mapping[str, str], dots: Collection[str]
+) -> None:
+    """Each track as a line (the truth thicker, below the others) or, in ``dots``, as dots."""
+    for name, xy in tracks.items():
+        truth = colours[name] == "black"
+        if name in dots:
+            ax.scatter(xy[:, 0], xy[:, 1], s=12.0, color=colours[name], edgecolors="white",
+                       linewidths=0.3, alpha=0.85, label=name, zorder=4)  # fmt: skip
+            continue
+        ax.plot(
+            xy[:, 0],
+            xy[:, 1],
+            color=colours[name],
+            lw=2.0 if truth else 1.4,
+            label=name,
+            zorder=3 if truth else 4,
+        )
+
+
+def _draw_ellipses(
+    ax: Any,
+    name: str,
+    xy: np.ndarray,
+    cov: np.ndarray,
+    colour: str,
+    every: int,
+    nsigma: float,
+) -> None:
+    """The ``nsigma`` position ellipses (N, 2, 2 covariances, m^2) of every ``every``-th
+    frame of one track (frames with non-finite values skipped)."""
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.shape != (len(xy), 2, 2):
+        raise ValueError(f"ellipses {name!r}: expected shape ({len(xy)}, 2, 2), got {cov.shape}")
+    idx = np.arange(0, len(xy), max(1, int(every)))
+    ok = np.all(np.isfinite(cov[idx]), axis=(1, 2)) & np.all(np.isfinite(xy[idx]), axis=1)
+    idx = idx[ok]
+    if idx.size:
+        polys = _ellipse_polygons(xy[idx], cov[idx], nsigma)
+        ax.add_collection(
+            LineCollection(list(polys), colors=colour, linewidths=0.8, alpha=0.8, zorder=5)
+        )
+
+
+def _fit_view(fig: Figure, ax: Any, tracks: Mapping[str, np.ndarray], margin_m: float) -> None:
+    """The view: the tracks' bounding box plus ``margin_m``, the figure shaped like it."""
+    pts = np.concatenate(list(tracks.values()))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size:
+        lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        # figure shaped like the view (equal axes), so a long drive is not a thin strip
+        aspect = float(np.clip((hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9), 0.3, 1.6))
+        fig.set_size_inches(8.0, 1.2 + 6.8 * aspect)
+
+
 # --------------------------------------------------------------------------- trajectories
 def plot_trajectories(
     out_path: str | Path,
@@ -136,64 +212,15 @@ def plot_trajectories(
     fig = Figure(figsize=(7.0, 7.0))
     ax = fig.add_subplot()
     if mosaic is not None:
-        if mosaic_extent_m is None:
-            raise ValueError("mosaic given without mosaic_extent_m")
-        e0, e1, n0, n1 = (float(v) for v in mosaic_extent_m)
-        # origin "upper" + extent (left, right, bottom, top): row 0 is the northern edge
-        img = _image(mosaic, "mosaic")
-        ax.imshow(
-            img,
-            extent=(e0, e1, n0, n1),
-            origin="upper",
-            interpolation="bilinear",
-            cmap="gray" if img.ndim == 2 else None,
-            zorder=0,
-        )
+        _draw_mosaic(ax, mosaic, mosaic_extent_m)
     else:
         ax.grid(True, alpha=0.3)
-    dots = set(markers)
-    for name, xy in tracks.items():
-        truth = colours[name] == "black"
-        if name in dots:
-            ax.scatter(xy[:, 0], xy[:, 1], s=12.0, color=colours[name], edgecolors="white",
-                       linewidths=0.3, alpha=0.85, label=name, zorder=4)  # fmt: skip
-            continue
-        ax.plot(
-            xy[:, 0],
-            xy[:, 1],
-            color=colours[name],
-            lw=2.0 if truth else 1.4,
-            label=name,
-            zorder=3 if truth else 4,
-        )
+    _draw_tracks(ax, tracks, colours, set(markers))
     for name, cov in (ellipses or {}).items():
         if name not in tracks:
             raise ValueError(f"ellipses for {name!r}, which is not a trajectory")
-        cov = np.asarray(cov, dtype=np.float64)
-        xy = tracks[name]
-        if cov.shape != (len(xy), 2, 2):
-            raise ValueError(
-                f"ellipses {name!r}: expected shape ({len(xy)}, 2, 2), got {cov.shape}"
-            )
-        idx = np.arange(0, len(xy), max(1, int(ellipse_every)))
-        ok = np.all(np.isfinite(cov[idx]), axis=(1, 2)) & np.all(np.isfinite(xy[idx]), axis=1)
-        idx = idx[ok]
-        if idx.size:
-            polys = _ellipse_polygons(xy[idx], cov[idx], ellipse_nsigma)
-            ax.add_collection(
-                LineCollection(
-                    list(polys), colors=colours[name], linewidths=0.8, alpha=0.8, zorder=5
-                )
-            )
-    pts = np.concatenate(list(tracks.values()))
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if pts.size:
-        lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        # figure shaped like the view (equal axes), so a long drive is not a thin strip
-        aspect = float(np.clip((hi[1] - lo[1]) / max(hi[0] - lo[0], 1e-9), 0.3, 1.6))
-        fig.set_size_inches(8.0, 1.2 + 6.8 * aspect)
+        _draw_ellipses(ax, name, tracks[name], cov, colours[name], ellipse_every, ellipse_nsigma)
+    _fit_view(fig, ax, tracks, margin_m)
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
@@ -315,6 +342,34 @@ def plot_error_cdfs(
 
 
 # --------------------------------------------------------------------------- paper figures
+def _draw_vehicle(
+    ax: Any, name: str, uv: Any, yaw: float | None, colour: str, arrow_px: float
+) -> None:
+    """A vehicle position (2,) in crop pixels as a marker, with a heading arrow of
+    ``arrow_px`` when its map heading ``yaw`` (rad, 0 = east, CCW) is given."""
+    u, v = np.asarray(uv, dtype=np.float64).reshape(-1)[:2]
+    ax.plot(
+        u,
+        v,
+        marker="o",
+        ms=7,
+        mfc=colour,
+        mec="black",
+        mew=1.0,
+        ls="none",
+        label=f"{name} vehicle",
+    )
+    if yaw is not None:
+        # north-up image: east = +u, north = -v
+        du, dv = arrow_px * np.cos(yaw), -arrow_px * np.sin(yaw)
+        ax.annotate(
+            "",
+            xy=(u + du, v + dv),
+            xytext=(u, v),
+            arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.5},
+        )
+
+
 def plot_frame_alignment(
     out_path: str | Path,
     sat_image: np.ndarray,
@@ -365,28 +420,8 @@ def plot_frame_alignment(
         ax.plot(it[:, 0], it[:, 1], "-o", color="yellow", ms=2.5, lw=1.0, label="LM iterates")
     arrow = arrow_px if arrow_px is not None else 0.06 * max(h, w)
     for name, uv in vehicle_uv.items():
-        u, v = np.asarray(uv, dtype=np.float64).reshape(-1)[:2]
-        ax.plot(
-            u,
-            v,
-            marker="o",
-            ms=7,
-            mfc=colours[name],
-            mec="black",
-            mew=1.0,
-            ls="none",
-            label=f"{name} vehicle",
-        )
         yaw = (vehicle_yaw_rad or {}).get(name)
-        if yaw is not None:
-            # north-up image: east = +u, north = -v
-            du, dv = arrow * np.cos(yaw), -arrow * np.sin(yaw)
-            ax.annotate(
-                "",
-                xy=(u + du, v + dv),
-                xytext=(u, v),
-                arrowprops={"arrowstyle": "->", "color": colours[name], "lw": 1.5},
-            )
+        _draw_vehicle(ax, name, uv, yaw, colours[name], arrow)
     ax.set_xlim(-0.5, w - 0.5)
     ax.set_ylim(h - 0.5, -0.5)
     ax.set_axis_off()

@@ -1,9 +1,10 @@
-"""Self-contained HTML reports and Markdown tables of results.
+"""Result tables and self-contained HTML reports.
 
 :func:`write_report` writes ONE HTML file that needs nothing else: images are embedded as
 base64 ``data:`` URIs, the CSS is inline, there are no scripts and no external references, so
 the file can be mailed, archived or opened offline. All text is HTML-escaped.
-:func:`table_markdown` renders the same tables for the README and the console.
+:func:`table_markdown` renders the same tables for the README and the console;
+:func:`print_table` prints one as a rich table, the package's one console table printer.
 
 A section is a dict with ``"heading"`` (str, required) and optionally ``"text"`` (plain text;
 blank lines separate paragraphs), ``"table"`` (``{"columns": [...], "rows": [[...], ...]}``)
@@ -120,6 +121,37 @@ def table_markdown(columns: Sequence[Any], rows: Sequence[Sequence[Any]]) -> str
     return "\n".join(lines)
 
 
+def print_table(
+    title: str,
+    header: Sequence[str],
+    rows: Sequence[Sequence[Any]],
+    caption: str | None = None,
+    *,
+    console: Any = None,
+    min_width: int | None = None,
+) -> Any:
+    """Print a table with rich and return the rich ``Table``: the first column (the row's
+    name) left-aligned and never wrapped, the others right-aligned; cells that are not
+    strings are formatted by :func:`format_cell`. Without ``console``, a console that is not
+    a terminal (a log file, a pipe) is at least ``min_width`` characters wide (default 10 per
+    column + 20), so that wide tables are not squeezed."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, caption=caption or None, caption_justify="left")
+    for i, label in enumerate(header):
+        table.add_column(str(label), justify="left" if i == 0 else "right", no_wrap=i == 0)
+    for row in rows:
+        table.add_row(*(v if isinstance(v, str) else format_cell(v) for v in row))
+    if console is None:
+        console = Console()
+        if not console.is_terminal:
+            width = 10 * len(header) + 20 if min_width is None else min_width
+            console = Console(width=max(console.width, width))
+    console.print(table)
+    return table
+
+
 # --------------------------------------------------------------------------- HTML
 def _esc(text: Any) -> str:
     return html.escape(str(text), quote=True)
@@ -215,4 +247,4 @@ def write_report(out_path: str | Path, title: str, sections: Sequence[Mapping[st
     return path
 
 
-__all__ = ["format_cell", "render_report", "table_markdown", "write_report"]
+__all__ = ["format_cell", "print_table", "render_report", "table_markdown", "write_report"]
