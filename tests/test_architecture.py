@@ -34,6 +34,7 @@ FLOORS = {
     "sibcl_fg.checkpoint": 4,
     "sibcl_fg.runtime": 4,
     "sibcl_fg.sequential": 4,
+    "sibcl_fg.training": 4,
 }
 """Floor of each bottom module and sub-package (and everything inside it); any other module is
 a top module on floor ``TOP``."""

@@ -1,4 +1,5 @@
-"""Training: outputs, JSON-lines log, checkpoints, exact resume, configs, 2-process torchrun."""
+"""Training: outputs, JSON-lines log, checkpoints, exact resume, skipped steps, the time limit,
+configs, 2-process torchrun."""
 
 from __future__ import annotations
 
@@ -152,6 +153,54 @@ def test_resume_changed_config_keeps_steps(world_root, tmp_path):
     more = train(replace(cfg, max_steps=2, batch_size=1), tmp_path, resume=True,
                  model_factory=StandIn, progress=False)  # fmt: skip
     assert more["step"] == 2
+
+
+class NonFiniteOnce(StandIn):
+    """StandIn whose second training loss is infinite: that step's update must be skipped."""
+
+    def __init__(self, cfg=None) -> None:
+        super().__init__(cfg)
+        self.calls = 0
+
+    def loss(self, batch, pred):
+        out = super().loss(batch, pred)
+        self.calls += self.training
+        if self.training and self.calls == 2:
+            out["total"] = out["total"] * float("inf")
+        return out
+
+
+def test_trainer_skips_a_non_finite_step(world_root, tmp_path):
+    from sibcl_fg.runtime import DistContext
+    from sibcl_fg.training import Trainer
+
+    no_val = {**to_dict(_cfg(world_root).data), "val_split": None}
+    one = _cfg(world_root, max_steps=1, data=no_val)
+    Trainer(one, tmp_path / "one", DistContext(), model_factory=StandIn, progress=False).fit()
+    two = replace(one, max_steps=2)
+    trainer = Trainer(two, tmp_path / "two", DistContext(), model_factory=NonFiniteOnce,
+                      progress=False)  # fmt: skip
+    res = trainer.fit()
+    assert res["step"] == trainer.step == 2 and trainer.skipped == 1
+    lines = [e for e in _log(tmp_path / "two" / "log.jsonl") if e["kind"] == "train"]
+    assert [e["skipped"] for e in lines] == [0, 1]
+    a = load_checkpoint(tmp_path / "one" / "last.pt")
+    b = load_checkpoint(tmp_path / "two" / "last.pt")
+    for k, v in a["model"].items():  # the skipped step left the weights as step 1 made them
+        assert torch.equal(b["model"][k], v), k
+
+
+def test_max_time_stops_cleanly_and_resumes(world_root, tmp_path):
+    from sibcl_fg.train import train
+
+    cfg = _cfg(world_root, max_steps=3, max_time_s=0.0, val_every=0)
+    res = train(cfg, tmp_path, model_factory=StandIn, progress=False)
+    assert (res["stopped"], res["step"]) == ("max_time", 1)
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 1
+    assert [e["kind"] for e in _log(tmp_path / "log.jsonl")] == ["train"]  # no validation
+    res = train(replace(cfg, max_time_s=None), tmp_path, resume=True, model_factory=StandIn,
+                progress=False)  # fmt: skip
+    assert (res["stopped"], res["step"]) == ("max_steps", 3)
 
 
 def _torchrun(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

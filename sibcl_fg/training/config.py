@@ -1,0 +1,107 @@
+"""The training configuration: :class:`TrainConfig` and its parts, loaded from YAML.
+
+``configs/*.yaml`` hold a :class:`TrainConfig` as nested mappings; :func:`load_train_config`
+reads one with strict keys and ``key=value`` overrides (``sibcl_fg.config``). A config that
+could not take a single optimizer step is refused when it is built, naming the key.
+:func:`split_dataset_config` turns :class:`DataConfig` into the dataset config of one split.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from sibcl_fg.config import ConfigError, deep_merge, load_config
+from sibcl_fg.data.build import SampleConfig
+from sibcl_fg.models import ModelConfig
+
+
+@dataclass
+class DataConfig:
+    """Which dataset and splits to train on, and how samples are assembled."""
+
+    dataset: str = "kitti"  # a name in sibcl_fg.data.registry.DATASETS (kitti, ford)
+    root: Path = Path("data/KITTI")  # the dataset root
+    train_split: str = "train"  # split file path or name (KITTI: <root>/<name>_files.txt)
+    val_split: str | None = "val"  # None or "": no validation (best.pt is then not written)
+    layout: str | None = "patches"  # KITTI-CVL satellite layout: patches | grid | tiles
+    sample: SampleConfig = field(default_factory=SampleConfig)  # image / crop sizes, points
+    options: dict[str, Any] = field(default_factory=dict)  # more dataset config keys, all splits
+    train_options: dict[str, Any] = field(default_factory=dict)  # training split only (augment)
+    # m: validation keeps the paper's protocol (crop at the GPS point) whatever
+    # sample.crop_jitter_m the training split uses
+    val_crop_jitter_m: float = 0.0
+
+
+@dataclass
+class OptimConfig:
+    """Adam."""
+
+    lr: float = 1e-5  # paper: 1e-5 (VGG from ImageNet); the light model from scratch: ~1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 0.0
+    grad_clip: float = 0.0  # max global gradient norm (0: no clipping)
+
+
+@dataclass
+class TrainConfig:
+    """Everything ``sibcl-fg train`` needs (``configs/*.yaml`` + ``key=value`` overrides)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    batch_size: int = 3  # frames per optimizer step and process (paper: 3)
+    epochs: int = 10  # passes over the training split
+    max_steps: int | None = None  # stop after this many optimizer steps (before `epochs`)
+    max_time_s: float | None = None  # s, stop cleanly (last.pt) after this much wall time
+    num_workers: int = 0  # DataLoader worker processes per rank
+    seed: int = 0  # model init, batch order, per-rank RNGs
+    log_every: int = 10  # steps between log.jsonl lines
+    val_every: int = 0  # steps between validations (0: at the end of each epoch)
+    val_max_frames: int | None = 200  # validate on the first N frames of val_split
+    val_batch_size: int = 1
+    best_metric: Literal["position_median_m", "loss"] = "position_median_m"
+    checkpoint_every: int = 200  # steps between last.pt writes (and at the end)
+    device: str = "auto"  # auto | cpu | cuda
+    find_unused_parameters: bool = True  # DDP: tolerate parameters without gradient
+    init_weights: str | None = None  # a checkpoint whose weights a new run starts from
+    amp: Literal["off", "bf16"] = "off"  # bf16 autocast of the feature network (GPU); solver fp32
+
+    def __post_init__(self) -> None:
+        # a run that cannot take a single step would write an untrained last.pt
+        if self.epochs < 1:
+            raise ConfigError(f"epochs: must be >= 1, got {self.epochs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"max_steps: must be >= 1 (or null: no limit), got {self.max_steps}")
+
+
+def load_train_config(
+    path: str | Path | None, overrides: list[str] | tuple[str, ...] = ()
+) -> TrainConfig:
+    """``TrainConfig`` from a YAML file and ``key=value`` overrides (strict keys)."""
+    return load_config(TrainConfig, path, overrides)
+
+
+def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str, Any]:
+    """The dataset config dict of one split (``make_dataset(data.dataset, ...)``)."""
+    sample = data.sample
+    if not train:
+        sample = dataclasses.replace(sample, crop_jitter_m=float(data.val_crop_jitter_m))
+    d: dict[str, Any] = {"root": data.root, "split": split, "sample": sample}
+    if data.layout is not None:
+        d["layout"] = data.layout
+    d = deep_merge(d, dict(data.options))
+    if train:
+        d = deep_merge(d, dict(data.train_options))
+    return d
+
+
+__all__ = [
+    "DataConfig",
+    "OptimConfig",
+    "TrainConfig",
+    "load_train_config",
+    "split_dataset_config",
+]

@@ -1,0 +1,50 @@
+"""Training's validation: the model on the first validation frames, and their score.
+
+:func:`validation_records` runs the model on the first ``val_max_frames`` frames of the
+validation split, each rank every ``world_size``-th frame, and gathers the per-frame records
+on every rank; :func:`validation_score` is the number ``best.pt`` is chosen by (lower is
+better): the median camera position error in metres or the mean validation loss.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from sibcl_fg.eval.single_frame import run_frames
+from sibcl_fg.runtime import DistContext
+from sibcl_fg.training.config import TrainConfig
+
+
+def validation_records(
+    model: torch.nn.Module, ds: Dataset, cfg: TrainConfig, ctx: DistContext
+) -> list[dict[str, Any]]:
+    """Per-frame records of the first ``cfg.val_max_frames`` frames of ``ds``, in frame order,
+    on every rank (``with_loss`` when the score is the loss)."""
+    n_val = len(ds) if cfg.val_max_frames is None else min(len(ds), cfg.val_max_frames)
+    indices = list(range(n_val))[ctx.rank :: ctx.world_size]
+    recs = run_frames(model, ds, indices, ctx.device, cfg.val_batch_size, cfg.num_workers,
+                      with_loss=cfg.best_metric == "loss")  # fmt: skip
+    return sorted((r for part in ctx.gather(recs) for r in part), key=lambda r: r["index"])
+
+
+def position_median(records: list[dict[str, Any]]) -> float:
+    """Median camera position error (m) of per-frame records (non-finite -> inf)."""
+    d = [math.hypot(r["lateral_m"], r["longitudinal_m"]) for r in records]
+    d = [v if math.isfinite(v) else math.inf for v in d]
+    return float(np.median(d)) if d else math.inf
+
+
+def validation_score(records: list[dict[str, Any]], metric: str) -> float:
+    """The score of ``metric`` (``"loss"`` or ``"position_median_m"``); inf without frames."""
+    if metric == "loss":
+        losses = [r["loss"] for r in records if r["loss"] is not None]
+        return float(np.mean(losses)) if losses else math.inf
+    return position_median(records)
+
+
+__all__ = ["position_median", "validation_records", "validation_score"]
