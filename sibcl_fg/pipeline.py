@@ -55,7 +55,7 @@ from sibcl_fg.config import (
     save_config,
     to_dict,
 )
-from sibcl_fg.data.build import SampleConfig, build_sample
+from sibcl_fg.data.build import RawFrame, SampleConfig, build_sample
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError, XyzTileMap, _make_crop
@@ -738,12 +738,14 @@ def _refine(
     timing["gafe_s"] += gafe_window_s
     oxts = fr.oxts
     lat, lon, _, roll, pitch, yaw = (float(v) for v in oxts[:6])
-    sample = build_sample(
+    raw = RawFrame(
         image_rgb=fr.image, K=calib.K, points_velo=fr.points, T_velo2cam=calib.T_velo2cam2,
         T_cam2imu=calib.T_cam2imu, lat=lat, lon=lon, roll=roll, pitch=pitch, yaw=yaw, sat=crop,
-        timestamp=fr.timestamp, ids={"key": key, "frame": fr.name}, cfg=cfg.sample,
-        init_latlon_yaw=(float(lat_p), float(lon_p), float(st.prior[2])),
+        timestamp=fr.timestamp, ids={"key": key, "frame": fr.name},
     )  # fmt: skip
+    sample = build_sample(
+        raw, cfg.sample, init_latlon_yaw=(float(lat_p), float(lon_p), float(st.prior[2]))
+    )
     batch = collate_samples([sample]).to(device)
     timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
     pred = model.predict(batch, levels, _search_window(model, st, crop))

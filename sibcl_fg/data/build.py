@@ -25,7 +25,7 @@ Tensors are float32, except ``sat_center_latlon`` and ``timestamp``, which are f
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -141,93 +141,160 @@ def valid_point_mask(
     return out
 
 
+@dataclass(frozen=True)
+class RawFrame:
+    """One frame as a loader reads it, before it becomes a :class:`Sample`."""
+
+    image_rgb: np.ndarray  # (H, W, 3) uint8 RGB
+    K: np.ndarray  # (3, 3) intrinsics of that image
+    points_velo: np.ndarray  # (M, 4) float32 raw scan x, y, z, reflectance ((M, 3) accepted)
+    T_velo2cam: np.ndarray  # (4, 4) scan frame -> camera
+    T_cam2imu: np.ndarray  # (4, 4)
+    lat: float  # deg, OXTS packet
+    lon: float  # deg
+    roll: float  # rad
+    pitch: float  # rad
+    yaw: float  # rad
+    sat: SatCrop  # a satellite crop around the frame
+    timestamp: float  # POSIX s
+    ids: dict[str, Any]  # copied into the sample
+
+
+class _Checked(NamedTuple):
+    """The arrays of a raw frame, validated."""
+
+    image: np.ndarray
+    K: np.ndarray
+    T_velo2cam: np.ndarray
+    T_cam2imu: np.ndarray
+    points: np.ndarray
+    sat_image: np.ndarray
+
+
 def build_sample(
-    *,
-    image_rgb: np.ndarray,
-    K: np.ndarray,
-    points_velo: np.ndarray,
-    T_velo2cam: np.ndarray,
-    T_cam2imu: np.ndarray,
-    lat: float,
-    lon: float,
-    roll: float,
-    pitch: float,
-    yaw: float,
-    sat: SatCrop,
-    timestamp: float,
-    ids: dict[str, Any],
+    frame: RawFrame,
     cfg: SampleConfig,
+    *,
     init_offset: tuple[float, float, float] | None = None,
     rng: np.random.Generator | None = None,
     init_latlon_yaw: tuple[float, float, float] | None = None,
 ) -> Sample:
     """Assemble a :class:`Sample` (see the module docstring for the chain).
 
-    ``image_rgb`` (H, W, 3) uint8 RGB; ``K`` (3, 3) intrinsics of that image; ``points_velo``
-    (M, 4) float32 raw scan (x, y, z, reflectance; (M, 3) also accepted) in the frame that
-    ``T_velo2cam`` (4, 4) maps to the camera; ``T_cam2imu`` (4, 4); ``lat, lon`` (deg) and
-    ``roll, pitch, yaw`` (rad) from the OXTS packet; ``sat`` a crop around the frame;
-    ``timestamp`` POSIX s; ``ids`` copied into the sample (with ``n_valid_points``,
-    ``init_offset`` and ``sat_source`` added). ``init_offset`` = (d_lat_m, d_lon_m,
-    d_yaw_rad), default drawn from ``frame_key(ids)`` and ``cfg.init``. ``rng`` overrides the
-    per-frame seeded point sampling (e.g. a fresh draw per training epoch).
+    ``frame`` holds the raw pieces (``RawFrame``); its ``ids`` are copied into the sample
+    (with ``n_valid_points``, ``init_offset`` and ``sat_source`` added). ``init_offset`` =
+    (d_lat_m, d_lon_m, d_yaw_rad), default drawn from ``frame_key(ids)`` and ``cfg.init``.
+    ``rng`` overrides the per-frame seeded point sampling (e.g. a fresh draw per training
+    epoch).
 
     ``init_latlon_yaw = (lat_deg, lon_deg, yaw_rad)`` gives the prior directly (the sequential
     localizer's prediction) instead of an offset from the truth; the points are then tested
     against the satellite crop at that prior, not at the true pose, so that the truth chooses
     nothing the localizer sees (``init_offset`` is then recorded as the prior's offset).
     """
-    key = frame_key(ids)
-    where = f"frame {key}"
-    img = np.asarray(image_rgb)
+    key = frame_key(frame.ids)
+    arr = _checked(frame, cfg, f"frame {key}")
+    img, camera = _image_and_camera(arr.image, arr.K, cfg)
+    # 2-3. points in camera / levelled IMU frames and the true pose
+    p_cam = _points_in_camera(arr.points, arr.T_velo2cam)
+    T_c2l = _cam_to_level(frame.roll, frame.pitch, arr.T_cam2imu)
+    pose_gt_np = _pose_in_crop(frame.sat, frame.lat, frame.lon, frame.yaw)
+    pose_valid_np = pose_gt_np
+    if init_latlon_yaw is not None:
+        pose_valid_np = _pose_in_crop(frame.sat, *init_latlon_yaw)
+    ok = valid_point_mask(
+        p_cam, camera, T_c2l, pose_valid_np, frame.sat.proj, cfg.min_depth_m, cfg.max_depth_m
+    )
+    valid = np.flatnonzero(ok)
+    gen = rng if rng is not None else frame_rng(key, cfg.init.seed, stream=1)
+    chosen, mask = _choose_points(p_cam, valid, int(cfg.n_points), gen)
+    pose_gt, pose_init, offset = _poses(pose_gt_np, pose_valid_np, key, cfg, init_offset,
+                                        init_latlon_yaw is not None)  # fmt: skip
+    out_ids = dict(frame.ids)
+    out_ids.setdefault("key", key)
+    out_ids["n_valid_points"] = int(len(valid))
+    out_ids["init_offset"] = offset
+    out_ids["sat_source"] = frame.sat.source
+    f32 = torch.float32
+    return Sample(
+        image=_chw_float(img),
+        camera=camera.to(f32),
+        points_cam=torch.from_numpy(chosen).to(f32),
+        points_mask=torch.from_numpy(mask),
+        satellite=_chw_float(arr.sat_image),
+        sat_proj=frame.sat.proj.to(f32),
+        sat_center_latlon=torch.tensor(frame.sat.center_latlon, dtype=torch.float64),
+        T_cam2imu=Pose.from_4x4(torch.from_numpy(arr.T_cam2imu)).to(f32),
+        roll_pitch=torch.tensor([float(frame.roll), float(frame.pitch)], dtype=f32),
+        pose_gt=pose_gt.to(f32),
+        pose_init=pose_init.to(f32),
+        timestamp=torch.tensor(float(frame.timestamp), dtype=torch.float64),
+        ids=out_ids,
+    )
+
+
+def _checked(frame: RawFrame, cfg: SampleConfig, where: str) -> _Checked:
+    """The frame's arrays, or a DataError naming the frame and what is wrong."""
+    img = np.asarray(frame.image_rgb)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise DataError(f"{where}: image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
-    K = _matrix(K, (3, 3), "K", where)
-    T_v2c = _matrix(T_velo2cam, (4, 4), "T_velo2cam", where)
-    T_c2i = _matrix(T_cam2imu, (4, 4), "T_cam2imu", where)
-    pts = np.asarray(points_velo)
+    K = _matrix(frame.K, (3, 3), "K", where)
+    T_v2c = _matrix(frame.T_velo2cam, (4, 4), "T_velo2cam", where)
+    T_c2i = _matrix(frame.T_cam2imu, (4, 4), "T_cam2imu", where)
+    pts = np.asarray(frame.points_velo)
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
         raise DataError(f"{where}: points must be (M, 4) or (M, 3), got shape {pts.shape}")
-    sat_img = np.asarray(sat.image)
+    sat_img = np.asarray(frame.sat.image)
     if sat_img.ndim != 3 or sat_img.shape[2] != 3 or sat_img.shape[0] != sat_img.shape[1]:
         raise DataError(
-            f"{where}: satellite crop ({sat.source}) must be (S, S, 3), got {sat_img.shape}"
+            f"{where}: satellite crop ({frame.sat.source}) must be (S, S, 3), got {sat_img.shape}"
         )
     if cfg.n_points < 1:
         raise ValueError(f"SampleConfig.n_points must be >= 1, got {cfg.n_points}")
+    return _Checked(img, K, T_v2c, T_c2i, pts, sat_img)
 
-    # 1. image and camera
+
+def _image_and_camera(
+    img: np.ndarray, K: np.ndarray, cfg: SampleConfig
+) -> tuple[np.ndarray, Camera]:
+    """1. The image, resized to ``cfg.image_size`` if set, and its camera."""
     h0, w0 = img.shape[:2]
     camera = Camera.from_K(torch.as_tensor(K), float(w0), float(h0))
     if cfg.image_size is not None and tuple(cfg.image_size) != (w0, h0):
         w, h = (int(v) for v in cfg.image_size)
         img = resize_image(img, (w, h))
         camera = camera.scale(torch.tensor([w / w0, h / h0], dtype=camera.dtype))
+    return img, camera
 
-    # 2-3. points in camera / levelled IMU frames and the true pose
-    # float32 as the scan itself: ~1e-5 m at 120 m, and several times faster than float64
+
+def _points_in_camera(pts: np.ndarray, T_v2c: np.ndarray) -> np.ndarray:
+    """The finite scan points in the camera frame, float32 as the scan itself: ~1e-5 m at
+    120 m, and several times faster than float64."""
     xyz = np.ascontiguousarray(pts[:, :3], dtype=np.float32)
     xyz = xyz[np.isfinite(xyz).all(axis=1)]
-    p_cam = xyz @ T_v2c[:3, :3].T.astype(np.float32) + T_v2c[:3, 3].astype(np.float32)
+    return xyz @ T_v2c[:3, :3].T.astype(np.float32) + T_v2c[:3, 3].astype(np.float32)
+
+
+def _cam_to_level(roll: float, pitch: float, T_c2i: np.ndarray) -> np.ndarray:
+    """(4, 4) camera -> levelled IMU frame: ``Ry(pitch) Rx(roll) T_cam2imu``."""
     T_c2l = np.eye(4)
     R_level = np.asarray(euler_zyx_to_R(float(roll), float(pitch), 0.0), np.float64)
     T_c2l[:3, :3] = R_level @ T_c2i[:3, :3]
     T_c2l[:3, 3] = R_level @ T_c2i[:3, 3]
-    en = np.asarray(sat.local_frame().to_local(float(lat), float(lon)), np.float64)[:2]
-    pose_gt_np = np.array([en[0], en[1], float(yaw)], np.float64)
-    pose_valid_np = pose_gt_np
-    if init_latlon_yaw is not None:
-        lat_i, lon_i, yaw_i = (float(v) for v in init_latlon_yaw)
-        en_i = np.asarray(sat.local_frame().to_local(lat_i, lon_i), np.float64)[:2]
-        pose_valid_np = np.array([en_i[0], en_i[1], yaw_i], np.float64)
-    ok = valid_point_mask(
-        p_cam, camera, T_c2l, pose_valid_np, sat.proj, cfg.min_depth_m, cfg.max_depth_m
-    )
-    valid = np.flatnonzero(ok)
+    return T_c2l
 
-    # 4. sample or pad
-    n = int(cfg.n_points)
-    gen = rng if rng is not None else frame_rng(key, cfg.init.seed, stream=1)
+
+def _pose_in_crop(sat: SatCrop, lat: float, lon: float, yaw: float) -> np.ndarray:
+    """(east, north, yaw) of a GPS position and heading in the crop's local frame."""
+    en = np.asarray(sat.local_frame().to_local(float(lat), float(lon)), np.float64)[:2]
+    return np.array([en[0], en[1], float(yaw)], np.float64)
+
+
+def _choose_points(
+    p_cam: np.ndarray, valid: np.ndarray, n: int, gen: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """4. ``n`` valid points drawn without replacement, or all of them repeated as padding
+    (``(0, 0, 10)`` m when there are none); the mask marks the real ones."""
     mask = np.zeros(n, dtype=bool)
     if len(valid) >= n:
         chosen = p_cam[gen.choice(valid, size=n, replace=False)]
@@ -237,11 +304,22 @@ def build_sample(
         mask[: len(valid)] = True
     else:
         chosen = np.tile(np.asarray(PAD_POINT_CAM, np.float32), (n, 1))
+    return chosen, mask
 
-    # 5. poses
+
+def _poses(
+    pose_gt_np: np.ndarray,
+    pose_prior_np: np.ndarray,
+    key: str,
+    cfg: SampleConfig,
+    init_offset: tuple[float, float, float] | None,
+    prior_given: bool,
+) -> tuple[MapPose, MapPose, tuple[float, float, float]]:
+    """5. (pose_gt, pose_init, its offset (d_lat_m, d_lon_m, d_yaw_rad) from the truth): the
+    given prior, or the truth moved by ``init_offset`` (default drawn from the frame key)."""
     pose_gt = MapPose(torch.tensor(pose_gt_np, dtype=torch.float64))
-    if init_latlon_yaw is not None:
-        pose_init = MapPose(torch.tensor(pose_valid_np, dtype=torch.float64))
+    if prior_given:
+        pose_init = MapPose(torch.tensor(pose_prior_np, dtype=torch.float64))
         err = pose_errors(pose_init, pose_gt)
         d_lat = float(err["lateral"])
         d_lon = float(err["longitudinal"])
@@ -251,32 +329,12 @@ def build_sample(
             init_offset = sample_init_offset(key, cfg.init)
         d_lat, d_lon, d_yaw = (float(v) for v in init_offset)
         pose_init = apply_offset(pose_gt, d_lat, d_lon, d_yaw)
-
-    out_ids = dict(ids)
-    out_ids.setdefault("key", key)
-    out_ids["n_valid_points"] = int(len(valid))
-    out_ids["init_offset"] = (d_lat, d_lon, d_yaw)
-    out_ids["sat_source"] = sat.source
-    f32 = torch.float32
-    return Sample(
-        image=_chw_float(img),
-        camera=camera.to(f32),
-        points_cam=torch.from_numpy(chosen).to(f32),
-        points_mask=torch.from_numpy(mask),
-        satellite=_chw_float(sat_img),
-        sat_proj=sat.proj.to(f32),
-        sat_center_latlon=torch.tensor(sat.center_latlon, dtype=torch.float64),
-        T_cam2imu=Pose.from_4x4(torch.from_numpy(T_c2i)).to(f32),
-        roll_pitch=torch.tensor([float(roll), float(pitch)], dtype=f32),
-        pose_gt=pose_gt.to(f32),
-        pose_init=pose_init.to(f32),
-        timestamp=torch.tensor(float(timestamp), dtype=torch.float64),
-        ids=out_ids,
-    )
+    return pose_gt, pose_init, (d_lat, d_lon, d_yaw)
 
 
 __all__ = [
     "PAD_POINT_CAM",
+    "RawFrame",
     "SampleConfig",
     "build_sample",
     "frame_key",

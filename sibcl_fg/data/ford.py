@@ -49,7 +49,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -57,7 +57,7 @@ import yaml
 from torch.utils.data import Dataset
 
 from sibcl_fg.data.augment import Augmentation, AugmentConfig
-from sibcl_fg.data.build import SampleConfig, build_sample
+from sibcl_fg.data.build import RawFrame, SampleConfig, build_sample
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.data.sample import Sample
 from sibcl_fg.data.satmap import GridTile, GridTileMap, SatCrop, SatelliteCoverageError
@@ -127,6 +127,16 @@ def lzf_decompress(data: bytes, out_len: int) -> bytes:
     return bytes(out)
 
 
+class _PcdLayout(NamedTuple):
+    """What a PCD header says about the data."""
+
+    names: list[str]
+    dtypes: list[np.dtype]
+    counts: list[int]
+    n: int  # points
+    kind: str  # ascii, binary or binary_compressed
+
+
 def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
     """The fields of a PCD v0.5-0.7 file (``ascii``, ``binary``, ``binary_compressed``) as
     ``{name: (N,) or (N, count) array}``."""
@@ -134,6 +144,21 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: point file not found (expected a PCD file of map points)")
     raw = path.read_bytes()
+    header, pos = _pcd_header(path, raw)
+    layout = _pcd_layout(path, header)
+    body = raw[pos:]
+    if layout.kind == "ascii":
+        return _pcd_ascii(path, body, layout)
+    if layout.kind == "binary":
+        return _pcd_binary(path, body, layout)
+    if layout.kind == "binary_compressed":
+        return _pcd_compressed(path, body, layout)
+    raise DataError(f"{path}: PCD DATA {layout.kind!r} not supported (expected ascii, binary or "
+                    "binary_compressed)")  # fmt: skip
+
+
+def _pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """The header lines up to DATA as ``{KEY: values}`` and the offset of the data."""
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
@@ -147,7 +172,11 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
         key, *vals = line.split()
         header[key.upper()] = vals
         if key.upper() == "DATA":
-            break
+            return header, pos
+
+
+def _pcd_layout(path: Path, header: dict[str, list[str]]) -> _PcdLayout:
+    """Fields, their numpy types and counts, the number of points and the data kind."""
     try:
         names = header["FIELDS"]
         sizes = [int(v) for v in header["SIZE"]]
@@ -165,51 +194,65 @@ def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
         dtypes = [np.dtype(_PCD_TYPES[(t, s)]) for t, s in zip(types, sizes, strict=True)]
     except KeyError as err:
         raise DataError(f"{path}: unsupported PCD field type/size {err}") from err
+    return _PcdLayout(names, dtypes, counts, n, kind)
+
+
+def _pcd_ascii(path: Path, body: bytes, layout: _PcdLayout) -> dict[str, np.ndarray]:
+    """Fields of ``DATA ascii``: whitespace-separated numbers, one point a line."""
+    names, dtypes, counts, n = layout.names, layout.dtypes, layout.counts, layout.n
     fields: dict[str, np.ndarray] = {}
-    body = raw[pos:]
-    if kind == "ascii":
-        text = body.decode("ascii", errors="replace").split()
-        ncol = sum(counts)
-        if len(text) < n * ncol:
-            raise DataError(f"{path}: ascii PCD has {len(text)} values, expected {n} x {ncol}")
-        try:
-            table = np.array(text[: n * ncol], dtype=np.float64).reshape(n, ncol)
-        except ValueError as err:
-            raise DataError(f"{path}: ascii PCD data is not numeric") from err
-        col = 0
-        for name, dt, c in zip(names, dtypes, counts, strict=True):
-            fields[name] = table[:, col : col + c].astype(dt).squeeze(-1) if c == 1 else \
-                table[:, col : col + c].astype(dt)  # fmt: skip
-            col += c
-    elif kind == "binary":
-        rec = np.dtype(
-            [(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dtypes, counts, strict=True))]
-        )
-        if len(body) < n * rec.itemsize:
-            raise DataError(f"{path}: binary PCD has {len(body)} data bytes, expected "
-                            f"{n} points x {rec.itemsize} bytes")  # fmt: skip
-        arr = np.frombuffer(body[: n * rec.itemsize], dtype=rec, count=n)
-        for i, (name, c) in enumerate(zip(names, counts, strict=True)):
-            fields[name] = arr[f"f{i}"][:, 0].copy() if c == 1 else arr[f"f{i}"].copy()
-    elif kind == "binary_compressed":
-        if len(body) < 8:
-            raise DataError(f"{path}: binary_compressed PCD without its size words")
-        csize, usize = (int(v) for v in np.frombuffer(body[:8], dtype="<u4"))
-        try:
-            data = lzf_decompress(body[8 : 8 + csize], usize)
-        except ValueError as err:
-            raise DataError(f"{path}: corrupt LZF data in binary_compressed PCD ({err})") from err
-        off = 0
-        for name, dt, c in zip(names, dtypes, counts, strict=True):  # column-major fields
-            nb = n * c * dt.itemsize
-            if off + nb > len(data):
-                raise DataError(f"{path}: binary_compressed PCD data too short for {n} points")
-            a = np.frombuffer(data[off : off + nb], dtype=dt).reshape(n, c)
-            fields[name] = a[:, 0].copy() if c == 1 else a.copy()
-            off += nb
-    else:
-        raise DataError(f"{path}: PCD DATA {kind!r} not supported (expected ascii, binary or "
-                        "binary_compressed)")  # fmt: skip
+    text = body.decode("ascii", errors="replace").split()
+    ncol = sum(counts)
+    if len(text) < n * ncol:
+        raise DataError(f"{path}: ascii PCD has {len(text)} values, expected {n} x {ncol}")
+    try:
+        table = np.array(text[: n * ncol], dtype=np.float64).reshape(n, ncol)
+    except ValueError as err:
+        raise DataError(f"{path}: ascii PCD data is not numeric") from err
+    col = 0
+    for name, dt, c in zip(names, dtypes, counts, strict=True):
+        fields[name] = table[:, col : col + c].astype(dt).squeeze(-1) if c == 1 else \
+            table[:, col : col + c].astype(dt)  # fmt: skip
+        col += c
+    return fields
+
+
+def _pcd_binary(path: Path, body: bytes, layout: _PcdLayout) -> dict[str, np.ndarray]:
+    """Fields of ``DATA binary``: packed point records."""
+    names, dtypes, counts, n = layout.names, layout.dtypes, layout.counts, layout.n
+    rec = np.dtype(
+        [(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dtypes, counts, strict=True))]
+    )
+    if len(body) < n * rec.itemsize:
+        raise DataError(f"{path}: binary PCD has {len(body)} data bytes, expected "
+                        f"{n} points x {rec.itemsize} bytes")  # fmt: skip
+    arr = np.frombuffer(body[: n * rec.itemsize], dtype=rec, count=n)
+    return {
+        name: arr[f"f{i}"][:, 0].copy() if c == 1 else arr[f"f{i}"].copy()
+        for i, (name, c) in enumerate(zip(names, counts, strict=True))
+    }
+
+
+def _pcd_compressed(path: Path, body: bytes, layout: _PcdLayout) -> dict[str, np.ndarray]:
+    """Fields of ``DATA binary_compressed``: two size words, then LZF of the fields stored
+    column after column."""
+    names, dtypes, counts, n = layout.names, layout.dtypes, layout.counts, layout.n
+    if len(body) < 8:
+        raise DataError(f"{path}: binary_compressed PCD without its size words")
+    csize, usize = (int(v) for v in np.frombuffer(body[:8], dtype="<u4"))
+    try:
+        data = lzf_decompress(body[8 : 8 + csize], usize)
+    except ValueError as err:
+        raise DataError(f"{path}: corrupt LZF data in binary_compressed PCD ({err})") from err
+    fields: dict[str, np.ndarray] = {}
+    off = 0
+    for name, dt, c in zip(names, dtypes, counts, strict=True):  # column-major fields
+        nb = n * c * dt.itemsize
+        if off + nb > len(data):
+            raise DataError(f"{path}: binary_compressed PCD data too short for {n} points")
+        a = np.frombuffer(data[off : off + nb], dtype=dt).reshape(n, c)
+        fields[name] = a[:, 0].copy() if c == 1 else a.copy()
+        off += nb
     return fields
 
 
@@ -557,7 +600,7 @@ class FordCVLDataset(Dataset):
             "index": int(i),
             "satellite": tile.path.name,
         }
-        sample = build_sample(
+        frame = RawFrame(
             image_rgb=img,
             K=self.calib.K_for(w, h),
             points_velo=pts,
@@ -571,8 +614,8 @@ class FordCVLDataset(Dataset):
             sat=self.satellite(i),
             timestamp=self.timestamp(i),
             ids=ids,
-            cfg=self.cfg.sample,
         )
+        sample = build_sample(frame, self.cfg.sample)
         if self._augment is not None:
             sample = self._augment(sample, self._augment.seed_for(ids["key"], self.epoch))
         return sample

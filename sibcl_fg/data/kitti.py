@@ -40,7 +40,7 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from sibcl_fg.data.augment import Augmentation, AugmentConfig
-from sibcl_fg.data.build import SampleConfig, build_sample
+from sibcl_fg.data.build import RawFrame, SampleConfig, build_sample
 from sibcl_fg.data.calib import KittiCalib, read_kitti_calib
 from sibcl_fg.data.oxts import N_OXTS_FIELDS, DataError, read_oxts_packet, read_timestamps
 from sibcl_fg.data.sample import Sample
@@ -660,7 +660,7 @@ class KittiCVLDataset(Dataset):
             "split_line": f.line,
             "layout": self.cfg.layout,
         }
-        sample = build_sample(
+        frame = RawFrame(
             image_rgb=image,
             K=calib.K,
             points_velo=points,
@@ -674,9 +674,9 @@ class KittiCVLDataset(Dataset):
             sat=sat,
             timestamp=float(self._timestamps(f)[int(f.frame)]),
             ids=ids,
-            cfg=self.cfg.sample,
-            init_offset=self.init_offset(f, draw_key),
-            rng=rng,
+        )
+        sample = build_sample(
+            frame, self.cfg.sample, init_offset=self.init_offset(f, draw_key), rng=rng
         )
         if self._augment is not None:
             sample = self._augment(sample, self._augment.seed_for(f.key, self.epoch))

@@ -11,7 +11,7 @@ import pytest
 import torch
 from matplotlib.path import Path as PolyPath
 
-from sibcl_fg.data.build import PAD_POINT_CAM, SampleConfig, build_sample, frame_key
+from sibcl_fg.data.build import PAD_POINT_CAM, RawFrame, SampleConfig, build_sample, frame_key
 from sibcl_fg.data.calib import read_kitti_calib
 from sibcl_fg.data.oxts import DataError, read_oxts_packet
 from sibcl_fg.data.sample import collate_samples
@@ -37,6 +37,7 @@ def _frame(root: Path, key: str) -> dict:
 
 def _build(fr: dict, sat, cfg: SampleConfig, **kw):
     o, calib = fr["oxts"], fr["calib"]
+    settings = {k: kw.pop(k) for k in ("init_offset", "rng", "init_latlon_yaw") if k in kw}
     args = dict(
         image_rgb=fr["image"],
         K=calib.K,
@@ -51,10 +52,9 @@ def _build(fr: dict, sat, cfg: SampleConfig, **kw):
         sat=sat,
         timestamp=1.5e9 + 0.25,
         ids={"key": fr["key"], "dataset": "synthetic"},
-        cfg=cfg,
     )
     args.update(kw)
-    return build_sample(**args)
+    return build_sample(RawFrame(**args), cfg, **settings)
 
 
 def _keys(root: Path, split: str) -> list[str]:
