@@ -43,7 +43,9 @@ def _camera_frame_rays(K: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray
     return _RAY_CACHE[key]
 
 
-def camera_rays(T_cam2enu: np.ndarray, K: np.ndarray, size: tuple[int, int]):
+def camera_rays(
+    T_cam2enu: np.ndarray, K: np.ndarray, size: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit ray directions in ENU (h*w, 3) (row-major pixels), the camera origin (3,), and the
     camera-frame z of each unit direction (h*w,) (depth = t * z_of_unit_dir)."""
     d_cam, z = _camera_frame_rays(K, size)

@@ -154,7 +154,7 @@ def value_noise(x: np.ndarray, y: np.ndarray, cell: float, seed: int = 0) -> np.
     return (a + (b - a) * fx) * (1 - fy) + (c + (d - c) * fx) * fy
 
 
-def fbm(x, y, cell: float, octaves: int = 3, seed: int = 0) -> np.ndarray:
+def fbm(x: np.ndarray, y: np.ndarray, cell: float, octaves: int = 3, seed: int = 0) -> np.ndarray:
     """Fractal value noise in [0, 1): octaves at cell, cell/2, ... with halving weights."""
     total = np.zeros(np.shape(x), np.float32)
     w, norm = 1.0, 0.0

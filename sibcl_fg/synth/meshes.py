@@ -20,8 +20,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from sibcl_fg.synth.world import CLASSES, Cars, Town
+from sibcl_fg.synth.world import CLASSES, Cars, Terrain, Town
 
 # Part ids of `Hits.part`: what kind of surface of an object was hit.
 PARTS: dict[str, int] = {
@@ -62,7 +63,16 @@ class Mesh:
     attrs: np.ndarray  # (V, 3) float32
 
     @staticmethod
-    def make(verts, faces, cls, obj, part, attrs, style=None) -> Mesh:
+    def make(
+        verts: ArrayLike,
+        faces: ArrayLike,
+        cls: ArrayLike,
+        obj: ArrayLike,
+        part: ArrayLike,
+        attrs: ArrayLike,
+        style: ArrayLike | None = None,
+    ) -> Mesh:
+        """A mesh; per-face labels (class, object, part, style) broadcast to the faces."""
         nf = len(faces)
         return Mesh(
             verts=np.asarray(verts, np.float64).reshape(-1, 3),
@@ -78,6 +88,7 @@ class Mesh:
 
     @staticmethod
     def concat(meshes: list[Mesh]) -> Mesh:
+        """One mesh of all (object indices kept, vertex indices offset)."""
         meshes = [m for m in meshes if len(m.faces)]
         if not meshes:
             return Mesh.make(np.zeros((0, 3)), np.zeros((0, 3)), 0, -1, 0, np.zeros((0, 3)))
@@ -221,7 +232,7 @@ def triangulate_polygon(poly: np.ndarray) -> np.ndarray:
     idx = list(range(n)) if area2 >= 0 else list(range(n))[::-1]
     tris: list[list[int]] = []
 
-    def cross(o, a, b) -> float:
+    def cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
     guard = 0
@@ -252,7 +263,7 @@ def triangulate_polygon(poly: np.ndarray) -> np.ndarray:
     return np.array(tris, np.int64).reshape(-1, 3)
 
 
-def terrain_mesh(terrain) -> tuple[np.ndarray, np.ndarray]:
+def terrain_mesh(terrain: Terrain) -> tuple[np.ndarray, np.ndarray]:
     """Indexed grid mesh of a `Terrain`: vertices (V, 3) float32, faces (F, 3) int32.
 
     Vertices sit at the raster cell centres plus a border row/column on the raster edge with the
@@ -399,7 +410,7 @@ def pole_meshes(town: Town) -> Mesh:
     return Mesh.concat([poles, signs])
 
 
-def car_meshes(cars: Cars | None, terrain) -> Mesh:
+def car_meshes(cars: Cars | None, terrain: Terrain) -> Mesh:
     """Boxes of a car set standing on the terrain: body, cabin and 4 wheels per car."""
     if cars is None or len(np.asarray(cars.xy).reshape(-1, 2)) == 0:
         return Mesh.concat([])

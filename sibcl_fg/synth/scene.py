@@ -181,7 +181,9 @@ class SceneCaster:
     scene index (parked cars first when included, then `cars`).
     """
 
-    def __init__(self, town: Town, include_parked_cars: bool = True, cars: Cars | None = None):
+    def __init__(
+        self, town: Town, include_parked_cars: bool = True, cars: Cars | None = None
+    ) -> None:
         self.town = town
         self.static_cars = concat_cars(town.parked_cars if include_parked_cars else None, cars)
         tv, tf = terrain_mesh(town.terrain)
