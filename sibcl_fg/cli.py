@@ -27,6 +27,15 @@ log = logging.getLogger("sibcl_fg")
 
 EXIT_ERROR = 2
 """Exit status of an expected error (bad input: a config, data, checkpoint or output folder)."""
+PLOT_MAX_DPI = 1000.0
+"""The finest ``plot --dpi`` (a figure is then ~10000 px wide)."""
+SYNTH_MAX_DRIVES = 100
+SYNTH_MAX_FRAMES = 100_000
+"""Frames of one generated drive at most (2.8 hours at 10 Hz, ~250 GB of images and scans)."""
+SYNTH_MAX_SIZE_M = 2000.0
+SYNTH_MAX_MARGIN_M = 500.0
+"""m: the largest town core and fields of ``synth`` (its rasters grow with the square of the
+side: 0.1 m ground cells)."""
 _state = {"verbose": False}
 
 
@@ -70,6 +79,19 @@ def _check_model(model: object, path: Path | None) -> None:
         check_nested_range(model, "solver.iterations", "model", ge=1)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}" if path is not None else str(err)) from err
+
+
+def _check_option(hint: str, value: float | None, **bounds: float) -> None:
+    """Refuse an option's value that is not a finite number within ``bounds`` (``ge``, ``gt``,
+    ``le`` of :func:`sibcl_fg.config.check_range`) as a bad option naming it; None passes."""
+    from sibcl_fg.config import ConfigError, check_range
+
+    if value is None:
+        return
+    try:
+        check_range(hint, value, **bounds)
+    except ConfigError as err:
+        raise typer.BadParameter(str(err).removeprefix(f"{hint}: "), param_hint=hint) from None
 
 
 def _check_world(root: Path) -> None:
@@ -168,6 +190,7 @@ def plot(
     folder; prints its table."""
     from sibcl_fg.eval.runs import print_rows, redraw
 
+    _check_option("--dpi", dpi, gt=0, le=PLOT_MAX_DPI)
     res = redraw(run, dpi=dpi)
     print_rows(res["rows"], res["title"], res["caption"])
     typer.echo(f"wrote {len(res['plots']) + len(res['frame_plots'])} plots and {res['report']}")
@@ -206,11 +229,17 @@ def synth(
         if style is not None and style not in TOWN_STYLES:
             raise typer.BadParameter(f"unknown town style {style!r}; use one of {TOWN_STYLES}")
     for hint, value, ok, want in (
+        ("--seed", seed, seed >= 0, ">= 0"),
         ("--drives", drives, drives >= 1, ">= 1"),
+        ("--drives", drives, drives <= SYNTH_MAX_DRIVES, f"<= {SYNTH_MAX_DRIVES}"),
         ("--frames", frames, frames >= 1, ">= 1"),
+        ("--frames", frames, frames <= SYNTH_MAX_FRAMES, f"<= {SYNTH_MAX_FRAMES}"),
         ("--size", size, size > 0 and size != float("inf"), "> 0 m"),
+        ("--size", size, size <= SYNTH_MAX_SIZE_M, f"<= {SYNTH_MAX_SIZE_M:g} m"),
         ("--margin", margin, margin is None or 0 <= margin < float("inf"), ">= 0 m"),
-    ):
+        ("--margin", margin, margin is None or margin <= SYNTH_MAX_MARGIN_M,
+         f"<= {SYNTH_MAX_MARGIN_M:g} m"),
+    ):  # fmt: skip
         if not ok:
             raise typer.BadParameter(f"must be {want}, got {value}", param_hint=hint)
     if out.exists() and not out.is_dir():
@@ -323,6 +352,9 @@ def evaluate(
     from sibcl_fg.config import check_nested_range, parse_overrides
     from sibcl_fg.evaluate import evaluate as run_evaluate
 
+    _check_option("--init-lateral", init_lateral, ge=0)
+    _check_option("--init-longitudinal", init_longitudinal, ge=0)
+    _check_option("--init-yaw", init_yaw, ge=0, le=180)
     given = parse_overrides(list(overrides or []))
     check_nested_range(given, "max_frames", ge=1, none_ok=True)
     _check_model(given.get("model") or {}, None)

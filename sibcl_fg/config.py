@@ -2,7 +2,8 @@
 
 Every config section is a dataclass whose defaults live next to the code that uses it. A YAML
 file or a dict is turned into the dataclass by `from_dict`, which raises `ConfigError` naming
-the full dotted key when a key is unknown or a value has the wrong type. Overrides from the
+the full dotted key when a key is unknown, a value has the wrong type, or a number is NaN or
+infinite (no key takes one; the dataclass's own range checks run first). Overrides from the
 command line (`solver.iterations=10`) are parsed with YAML scalar rules. `save_config` writes
 the resolved config next to an output, atomically.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import types
 import typing
 from pathlib import Path
@@ -117,11 +119,25 @@ def from_dict(cls: type[T], data: dict[str, Any] | None, prefix: str = "") -> T:
         key = f"{prefix}.{name}" if prefix else name
         kwargs[name] = _convert(value, hints[name], key)
     try:
-        return cls(**kwargs)
+        obj = cls(**kwargs)
     except ConfigError as err:
         if not prefix:
             raise
         raise ConfigError(_prefixed(prefix, str(err))) from err
+    for name in kwargs:  # after the config's own checks, which give their own message
+        _check_finite(f"{prefix}.{name}" if prefix else name, getattr(obj, name, None))
+    return obj
+
+
+def _check_finite(key: str, value: Any) -> None:
+    """Raise ``ConfigError("<key>: must be a finite number, got nan")`` for a NaN or infinite
+    float in ``value`` (a number, or lists / tuples of them): no config key takes one."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be a finite number, got {value!r}")
+    elif isinstance(value, (list, tuple)):
+        for i, item in enumerate(value):
+            _check_finite(f"{key}[{i}]", item)
 
 
 def _prefixed(prefix: str, msg: str) -> str:
@@ -203,7 +219,9 @@ def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
         try:
             value = yaml.safe_load(raw) if raw.strip() else ""
         except yaml.YAMLError as err:
-            raise ConfigError(f"override {item!r}: value is not valid YAML ({err})") from err
+            raise ConfigError(
+                f"override {item!r}: value is not valid YAML ({_problem(err)})"
+            ) from err
         node = nested
         parts = key.split(".")
         for part in parts[:-1]:
@@ -225,6 +243,15 @@ def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _problem(err: yaml.YAMLError) -> str:
+    """A YAML error in one line: the problem and where (PyYAML's own text spans several lines,
+    quoting the document)."""
+    problem = getattr(err, "problem", None) or (str(err).splitlines() or ["unknown error"])[0]
+    mark = getattr(err, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    return f"{problem}{where}"
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     """Read a YAML mapping; errors name the file."""
     path = Path(path)
@@ -237,7 +264,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     except OSError as err:
         raise ConfigError(f"{path}: cannot read the config ({err.strerror or err})") from err
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({err})") from err
+        raise ConfigError(f"{path}: not valid YAML ({_problem(err)})") from err
     if data is None:
         return {}
     if not isinstance(data, dict):

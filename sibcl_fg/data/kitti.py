@@ -89,6 +89,12 @@ def read_velodyne(path: str | Path) -> np.ndarray:
             "(expected float32 x, y, z, reflectance records)"
         )
     pts = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    bad = np.flatnonzero(~np.isfinite(pts[:, :3]).all(axis=1))
+    if len(bad):
+        raise DataError(
+            f"{path}: non-finite coordinates in the scan ({len(bad)} of {len(pts)} points, "
+            f"the first is point {int(bad[0])})"
+        )
     return pts.astype(np.float32, copy=False)
 
 
@@ -376,9 +382,7 @@ class KittiSequence:
             def loader(path: Path = image_path) -> np.ndarray:
                 return read_image_rgb(path)
 
-        points = drive.velodyne(index)
-        if not np.all(np.isfinite(points[:, :3])):
-            raise DataError(f"{drive.velodyne_path(index)}: non-finite coordinates in the scan")
+        points = drive.velodyne(index)  # refuses non-finite points
         oxts = T = None
         if drive.has_oxts:
             oxts = drive.oxts(index)
@@ -464,7 +468,11 @@ def read_split_file(path: Path) -> list[SplitFrame]:
     """Parse ``<date>/<drive>/<frame>.png [a b c]`` lines (blank and ``#`` lines skipped)."""
     out = []
     expected = "expected '<date>/<drive>/<frame>.png' optionally followed by three numbers"
-    for no, raw in enumerate(path.read_text().splitlines(), start=1):
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text file (a split list expected)") from None
+    for no, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -484,6 +492,8 @@ def read_split_file(path: Path) -> list[SplitFrame]:
                 raise DataError(f"{where}: {expected}, got {raw!r}") from err
             if not all(math.isfinite(v) for v in (a, b, c)):
                 raise DataError(f"{where}: non-finite offsets in {raw!r}")
+            if not all(-1.0 <= v <= 1.0 for v in (a, b, c)):
+                raise DataError(f"{where}: offsets must lie in [-1, 1], got {raw!r}")
             offsets = (a, b, c)
         date, drive, name = segs[0], drive_folder(segs[0], segs[1]), Path(segs[2]).stem
         out.append(SplitFrame(key, date, drive, name, path, no, offsets))
