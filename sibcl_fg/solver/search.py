@@ -223,7 +223,7 @@ def pose_search(
     ``window_m`` (B,) optional per-element half window (m, e.g. 3 sigma of a fused prior):
     lattice nodes outside it get logit -inf (the volume keeps the size of ``cfg.window_m``).
     """
-    B, C, Hs, Ws = F_sat.shape
+    B, _, _, Ws = F_sat.shape
     dev = F_sat.device
     S = float(sat_size_px)
     stride = S / Ws  # crop px per feature px
@@ -231,26 +231,11 @@ def pose_search(
     gamma = proj.gamma.to(dev, torch.float64)  # (B,)
     step = gamma * stride / up  # (B,) m
     max_window = float(cfg.window_m) if window_m is None else float(window_m.max())
-    half_extent = float(gamma.min()) * S / 2.0
-    if max_window > half_extent:
-        raise ValueError(
-            f"search window +-{max_window:.1f} m is larger than the satellite crop "
-            f"(+-{half_extent:.1f} m: {int(S)} px x {float(gamma.min()):.3f} m/px / 2): use a "
-            "larger sample.sat_size_px or a smaller model.search.window_m"
-        )
+    _check_window(max_window, float(gamma.min()), S)
     R = window_radius(max(max_window, 1e-6), float(step.min()))
     yaw_off = cfg.yaw_offsets_rad().to(dev)
-    K = yaw_off.numel()
 
-    valid = grd_valid.bool() & points_mask.bool() & torch.isfinite(points_level).all(-1)
-    valid = valid & torch.isfinite(a_grd)
-    idx, ok = select_points(valid, cfg.n_points)
-    pts = torch.gather(points_level, 1, idx[..., None].expand(-1, -1, 3))
-    f = torch.gather(f_grd, 1, idx[..., None].expand(-1, -1, C))
-    ok = ok & torch.isfinite(f).all(-1)
-    w = torch.gather(a_grd, 1, idx) * ok.to(a_grd.dtype)
-    f = torch.where(ok[..., None], f, torch.zeros_like(f))
-    pts = torch.where(ok[..., None], pts, torch.zeros_like(pts))
+    pts, f, w, ok = _gather_points(points_level, points_mask, f_grd, a_grd, grd_valid, cfg)
     n_pts = ok.sum(-1)
     prior_ok = torch.isfinite(pose_prior).all(-1)
     failed = (n_pts < int(cfg.min_points)) | ~prior_ok
@@ -260,26 +245,13 @@ def pose_search(
     # is linear, so upsampling the (C-channel) map equals upsampling the (M-channel) similarity
     G_up = _upsample(F_sat * A_sat, up)
     sim_up = similarity(f, w, G_up)  # (B, M, Hl, Wl)
-
-    # lattice coordinates of every point under every yaw at zero shift
-    poses_k = prior.to(torch.float64)[:, None, :].repeat(1, K, 1)
-    poses_k[..., 2] = poses_k[..., 2] + yaw_off
-    pts64 = pts.to(torch.float64)
-    uv = body_to_sat_uv(pts64[:, None].expand(-1, K, -1, -1), poses_k, _expand_proj(proj, K))
-    uv_node = (uv + 0.5) / stride * up - 0.5  # crop px -> lattice node (pixel-centre both)
-    nodes = torch.round(uv_node).long()  # (B, K, M, 2)
+    nodes = _lattice_nodes(prior, pts, proj, yaw_off, stride, up)  # (B, K, M, 2)
     score = _window_scores(sim_up, nodes, ok, R)  # (B, K, W, W)
     wsum = w.sum(-1).clamp(min=1e-9).to(score.dtype)
     tau_t = torch.as_tensor(tau, dtype=score.dtype, device=dev)
     logits = score / wsum[:, None, None, None] / tau_t
-
-    d = torch.arange(-R, R + 1, device=dev, dtype=torch.float64)
     if window_m is not None:
-        outside = (
-            d.abs()[None, :, None].maximum(d.abs()[None, None, :]) * step[:, None, None]
-            > window_m.to(dev, torch.float64)[:, None, None] + 1e-9
-        )
-        logits = logits.masked_fill(outside[:, None].to(dev), -math.inf)
+        logits = _mask_outside(logits, R, step, window_m)
     log_prob = torch.log_softmax(logits.reshape(B, -1), -1).reshape(logits.shape)
 
     res = _summarise(logits.detach(), log_prob.detach(), prior, step, yaw_off, R, cfg)
@@ -299,6 +271,71 @@ def pose_search(
         yaw_offsets=yaw_off,
         radius=R,
     )
+
+
+def _check_window(window_m: float, gamma: float, sat_size_px: float) -> None:
+    """A clear error when the search window does not fit in the satellite crop."""
+    half_extent = gamma * sat_size_px / 2.0
+    if window_m > half_extent:
+        raise ValueError(
+            f"search window +-{window_m:.1f} m is larger than the satellite crop "
+            f"(+-{half_extent:.1f} m: {int(sat_size_px)} px x {gamma:.3f} m/px / 2): use a "
+            "larger sample.sat_size_px or a smaller model.search.window_m"
+        )
+
+
+def _gather_points(
+    points_level: Tensor,
+    points_mask: Tensor,
+    f_grd: Tensor,
+    a_grd: Tensor,
+    grd_valid: Tensor,
+    cfg: SearchConfig,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(points (B, M, 3), features (B, M, C), weights (B, M), ok (B, M))`` of the
+    ``cfg.n_points`` points the search scores: valid, finite, zeroed where not ``ok``."""
+    C = f_grd.shape[-1]
+    valid = grd_valid.bool() & points_mask.bool() & torch.isfinite(points_level).all(-1)
+    valid = valid & torch.isfinite(a_grd)
+    idx, ok = select_points(valid, cfg.n_points)
+    pts = torch.gather(points_level, 1, idx[..., None].expand(-1, -1, 3))
+    f = torch.gather(f_grd, 1, idx[..., None].expand(-1, -1, C))
+    ok = ok & torch.isfinite(f).all(-1)
+    w = torch.gather(a_grd, 1, idx) * ok.to(a_grd.dtype)
+    f = torch.where(ok[..., None], f, torch.zeros_like(f))
+    pts = torch.where(ok[..., None], pts, torch.zeros_like(pts))
+    return pts, f, w, ok
+
+
+def _lattice_nodes(
+    prior: Tensor,
+    pts: Tensor,
+    proj: SatelliteProjection,
+    yaw_off: Tensor,
+    stride: float,
+    up: int,
+) -> Tensor:
+    """(B, K, M, 2) nearest lattice node of every point under every yaw offset at zero
+    shift from ``prior``."""
+    K = yaw_off.numel()
+    poses_k = prior.to(torch.float64)[:, None, :].repeat(1, K, 1)
+    poses_k[..., 2] = poses_k[..., 2] + yaw_off
+    pts64 = pts.to(torch.float64)
+    uv = body_to_sat_uv(pts64[:, None].expand(-1, K, -1, -1), poses_k, _expand_proj(proj, K))
+    uv_node = (uv + 0.5) / stride * up - 0.5  # crop px -> lattice node (pixel-centre both)
+    return torch.round(uv_node).long()
+
+
+def _mask_outside(logits: Tensor, R: int, step: Tensor, window_m: Tensor) -> Tensor:
+    """``logits`` (B, K, W, W) with -inf at the nodes farther than ``window_m`` (B,) from the
+    prior (Chebyshev distance, the window is a square)."""
+    dev = logits.device
+    d = torch.arange(-R, R + 1, device=dev, dtype=torch.float64)
+    outside = (
+        d.abs()[None, :, None].maximum(d.abs()[None, None, :]) * step[:, None, None]
+        > window_m.to(dev, torch.float64)[:, None, None] + 1e-9
+    )
+    return logits.masked_fill(outside[:, None].to(dev), -math.inf)
 
 
 def _expand_proj(proj: SatelliteProjection, K: int) -> SatelliteProjection:
