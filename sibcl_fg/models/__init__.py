@@ -11,7 +11,7 @@ from typing import Any
 
 from .gafe import GaFE
 
-_LAZY = {"ModelConfig", "SIBCLModel", "count_parameters"}
+_LAZY = {"ModelConfig", "PointSet", "SIBCLModel", "count_parameters"}
 
 
 def __getattr__(name: str) -> Any:
@@ -22,4 +22,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["GaFE", "ModelConfig", "SIBCLModel", "count_parameters"]
+__all__ = ["GaFE", "ModelConfig", "PointSet", "SIBCLModel", "count_parameters"]

@@ -151,6 +151,51 @@ def _sync(t: torch.Tensor) -> None:
         torch.cuda.synchronize(t.device)
 
 
+@dataclass
+class PointSet:
+    """The pose-independent half of a fix: a frame's points in its levelled IMU frame and the
+    ground features and attention sampled at their image projections, per level.
+
+    Several frames' sets, each moved into the newest frame by the odometry between them
+    (:meth:`moved`) and joined (:meth:`cat`), give a multi-frame fix: the points of a longer
+    stretch of road matched against one satellite crop by the same search and LM.
+    """
+
+    points_level: torch.Tensor  # (B, N, 3) m, levelled IMU frame (x forward, y left, z up)
+    mask: torch.Tensor  # (B, N) bool, real points (not padding)
+    f_grd: list[torch.Tensor]  # per level (B, N, C) ground features at the points
+    a_grd: list[torch.Tensor]  # per level (B, N) ground attention at the points
+    grd_valid: torch.Tensor  # (B, N) bool, the point projects into its image (and is real)
+
+    def moved(self, delta: torch.Tensor) -> PointSet:
+        """The set seen from another frame: ``delta`` (B, 3) = (dx_m, dy_m, dyaw_rad) is this
+        frame's pose in that frame's levelled frame (x forward, y left), p' = R(dyaw) p + d."""
+        c, s = torch.cos(delta[:, 2])[:, None], torch.sin(delta[:, 2])[:, None]
+        x, y = self.points_level[..., 0], self.points_level[..., 1]
+        xy = torch.stack([c * x - s * y + delta[:, None, 0], s * x + c * y + delta[:, None, 1]], -1)
+        pts = torch.cat([xy.to(self.points_level.dtype), self.points_level[..., 2:]], -1)
+        return dataclasses.replace(self, points_level=pts)
+
+    @staticmethod
+    def cat(sets: list[PointSet]) -> PointSet:
+        """The union of several sets of the same batch size (concatenated along the points)."""
+
+        def join(ts: list[torch.Tensor]) -> torch.Tensor:
+            return torch.cat(ts, 1)
+
+        return PointSet(
+            join([s.points_level for s in sets]),
+            join([s.mask for s in sets]),
+            [join(list(f)) for f in zip(*[s.f_grd for s in sets], strict=True)],
+            [join(list(a)) for a in zip(*[s.a_grd for s in sets], strict=True)],
+            join([s.grd_valid for s in sets]),
+        )
+
+    def detach(self) -> PointSet:
+        return PointSet(self.points_level.detach(), self.mask, [f.detach() for f in self.f_grd],
+                        [a.detach() for a in self.a_grd], self.grd_valid)  # fmt: skip
+
+
 class SIBCLModel(nn.Module):
     """GaFE (shared or separate) + LMSolver; see the module docstring."""
 
@@ -194,11 +239,14 @@ class SIBCLModel(nn.Module):
         batch: Sample,
         sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
         search_window_m: torch.Tensor | None = None,
+        points: PointSet | None = None,
     ) -> dict[str, Any]:
         """Refine ``batch.pose_init``; ``sat_levels`` (optional) are precomputed satellite
         GaFE levels of exactly ``batch.satellite`` (e.g. sliced from a cached larger window),
         whose side must then be a multiple of the coarsest stride; ``search_window_m`` (B,)
-        optional per-frame half windows of the search (m; e.g. 3 sigma of a fused prior)."""
+        optional per-frame half windows of the search (m; e.g. 3 sigma of a fused prior);
+        ``points`` (optional) the point set to match instead of the batch's own (a
+        multi-frame fix: :class:`PointSet`; the ground image is then not read)."""
         image, sat = batch.image, batch.satellite
         t0 = time.perf_counter()
         # the solver maps crop pixels to level pixels as (uv + 0.5) * Ws / S - 0.5, exact for
@@ -212,15 +260,31 @@ class SIBCLModel(nn.Module):
             )
         if pad:
             sat = F.pad(sat, (0, pad, 0, pad), mode="replicate")
-        grd_levels = self.gafe(image)
+        grd_levels = self.gafe(image) if points is None else []
         if sat_levels is None:
             sat_levels = (self.gafe_sat or self.gafe)(sat)
         if torch.is_autocast_enabled(image.device.type):  # bf16 features -> fp32 solver
             grd_levels = [(f.float(), a.float()) for f, a in grd_levels]
             sat_levels = [(f.float(), a.float()) for f, a in sat_levels]
             with torch.autocast(device_type=image.device.type, enabled=False):
-                return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m)
-        return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m)
+                return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m,
+                                   points)  # fmt: skip
+        return self._match(batch, grd_levels, sat_levels, sat, t0, search_window_m, points)
+
+    def point_set(
+        self, batch: Sample, grd_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None
+    ) -> PointSet:
+        """The frame's :class:`PointSet`: its points and the ground features at them (GaFE of
+        ``batch.image`` unless its levels ``grd_levels`` are given)."""
+        if grd_levels is None:
+            grd_levels = self.gafe(batch.image)
+        points_cam, mask, points_level = self.points(batch)
+        uv, in_image = batch.camera.project(points_cam)
+        f_grd, a_grd = [], []
+        for (f_g, a_g), s in zip(grd_levels, self.cfg.strides, strict=True):
+            f_grd.append(sample_image_points(f_g.float(), uv, s))
+            a_grd.append(sample_image_points(a_g.float(), uv, s)[..., 0])
+        return PointSet(points_level, mask, f_grd, a_grd, in_image & mask)
 
     def _match(
         self,
@@ -230,19 +294,19 @@ class SIBCLModel(nn.Module):
         sat: torch.Tensor,
         t0: float,
         search_window_m: torch.Tensor | None,
+        points: PointSet | None = None,
     ) -> dict[str, Any]:
-        """Points, ground features at their projections, search and LM (see ``forward``)."""
+        """Points, ground features at their projections, search and LM (see ``forward``);
+        ``points``: a (multi-frame) point set to use instead of the batch's own."""
         _sync(sat_levels[-1][0])
         t1 = time.perf_counter()
-
-        points_cam, mask, points_level = self.points(batch)
-        uv, in_image = batch.camera.project(points_cam)
-        grd_valid = in_image & mask
-        levels = []
-        for (f_g, a_g), (f_s, a_s), s in zip(grd_levels, sat_levels, self.cfg.strides, strict=True):
-            f = sample_image_points(f_g, uv, s)
-            a = sample_image_points(a_g, uv, s)[..., 0]
-            levels.append(LevelInput(F_sat=f_s, A_sat=a_s, f_grd=f, a_grd=a, grd_valid=grd_valid))
+        if points is None:
+            points = self.point_set(batch, grd_levels)
+        points_level, mask = points.points_level, points.mask
+        levels = [
+            LevelInput(F_sat=f_s, A_sat=a_s, f_grd=f, a_grd=a, grd_valid=points.grd_valid)
+            for (f_s, a_s), f, a in zip(sat_levels, points.f_grd, points.a_grd, strict=True)
+        ]
 
         S = int(sat.shape[-1])
         t2 = time.perf_counter()
@@ -366,9 +430,10 @@ class SIBCLModel(nn.Module):
         batch: Sample,
         sat_levels: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
         search_window_m: torch.Tensor | None = None,
+        points: PointSet | None = None,
     ) -> dict[str, Any]:
         """``forward`` without autograd (the train/eval mode is left as it is)."""
-        return self.forward(batch, sat_levels, search_window_m)
+        return self.forward(batch, sat_levels, search_window_m, points)
 
     # ------------------------------------------------------------------ loss
     def loss(self, batch: Sample, pred: dict[str, Any]) -> dict[str, torch.Tensor]:

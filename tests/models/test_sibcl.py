@@ -314,3 +314,33 @@ def test_bf16_autocast_runs_the_features_in_bf16_and_the_solver_in_fp32() -> Non
     with torch.autocast("cpu", dtype=torch.bfloat16):
         pred = model(batch)
     assert pred["pose"].dtype == torch.float32 and pred["covariance"].dtype == torch.float32
+
+
+def test_point_sets_give_the_same_fix_and_move_with_the_odometry() -> None:
+    from sibcl_fg.geometry.satellite import body_to_sat_uv
+    from sibcl_fg.models.sibcl import PointSet
+
+    torch.manual_seed(0)
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    model = SIBCLModel(ModelConfig(**SEARCH)).eval()
+    own = model.predict(batch)
+    ps = model.point_set(batch)
+    given = model.predict(batch, points=ps)
+    assert torch.equal(given["pose"], own["pose"]) and given["features"]["grd"] == []
+    # moved into another frame: the points land where the composed pose puts them
+    delta = torch.tensor([[-4.0, 1.5, 0.3], [-2.0, -0.5, -0.2]])
+    pose_new = torch.tensor([[0.5, -0.3, 0.4], [1.0, 2.0, -1.0]])
+    c, s = torch.cos(pose_new[:, 2]), torch.sin(pose_new[:, 2])
+    pose_old = torch.stack([pose_new[:, 0] + c * delta[:, 0] - s * delta[:, 1],
+                            pose_new[:, 1] + s * delta[:, 0] + c * delta[:, 1],
+                            pose_new[:, 2] + delta[:, 2]], -1)  # fmt: skip
+    moved = ps.moved(delta)
+    uv_new = body_to_sat_uv(moved.points_level, pose_new, batch.sat_proj)
+    uv_old = body_to_sat_uv(ps.points_level, pose_old, batch.sat_proj)
+    torch.testing.assert_close(uv_new, uv_old, atol=1e-4, rtol=0)
+    # a multi-frame set: all points take part (twice the points at every level)
+    both = PointSet.cat([ps, moved])
+    out = model.predict(batch, points=both)
+    assert out["levels"][-1].f_grd.shape[1] == 2 * ps.f_grd[-1].shape[1]
+    assert out["points_level"].shape[1] == 2 * ps.points_level.shape[1]
+    assert torch.isfinite(out["pose"]).all()
