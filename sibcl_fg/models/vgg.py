@@ -42,8 +42,6 @@ LIGHT_CHANNELS = (16, 32, 64, 96, 128)
 """Widths of the light encoder's five blocks (strides 1, 2, 4, 8, 16)."""
 
 
-
-
 def make_vgg_features(name: str) -> nn.Sequential:
     """torchvision's ``make_layers(cfgs[...], batch_norm=False)``: identical module indices."""
     if name not in VGG_CFGS:
