@@ -28,6 +28,9 @@ Layouts read here (``docs/REFERENCE.md``):
   640x640_scale_2.png`` (1280 px centred at ``lat, lon``), a frame paired with the tile whose
   centre is nearest.
 
+The crop and the map interface are in :mod:`sibcl_fg.data.satcrop`, the grid tiles in
+:mod:`sibcl_fg.data.satgrid`; their names are importable from here.
+
 Every bad input raises :class:`~sibcl_fg.data.oxts.DataError` (a crop leaving the coverage:
 its subclass :class:`SatelliteCoverageError`) naming the file or the point and what was
 expected.
@@ -37,219 +40,31 @@ from __future__ import annotations
 
 import json
 import math
-import re
-from abc import ABC, abstractmethod
-from collections import OrderedDict
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
-import cv2
 import numpy as np
 
 from sibcl_fg.data.oxts import DataError
+from sibcl_fg.data.satcrop import (
+    _LRU,
+    PATCH_SIZE_PX,
+    SatCrop,
+    SatelliteCoverageError,
+    SatelliteMap,
+    _check_size,
+    _decode,
+    _fmt_latlon,
+    _make_crop,
+    _window_origin,
+    center_crop,
+)
+from sibcl_fg.data.satgrid import GRID_NAME_FORMAT, GridTile, GridTileMap, parse_grid_name
 from sibcl_fg.geometry.geodesy import (
     TILE_SIZE,
-    LocalFrame,
     latlon_to_pixel,
-    meters_per_pixel,
     pixel_to_latlon,
 )
-from sibcl_fg.geometry.satellite import SatelliteProjection
-
-PATCH_SIZE_PX = 1280
-"""Side of a HighlyAccurate patch and of a SIBCL grid tile (640 x 640 at scale 2)."""
-
-
-class SatelliteCoverageError(DataError):
-    """A requested crop leaves the area the satellite map covers."""
-
-
-# --------------------------------------------------------------------------- the crop
-@dataclass
-class SatCrop:
-    """A north-up satellite crop and its georeference.
-
-    ``image`` is ``(S, S, 3)`` uint8 RGB (``XyzTileMap(mode="raw")`` keeps the tiles' own
-    single-channel dtype). ``proj``: size ``S``, ``gamma = meters_per_pixel(lat_ref, zoom,
-    scale)`` and the reference pixel ``c`` (float64). ``center_latlon``: exact ``(lat, lon)``
-    in degrees of ``uv = c``. ``source``: the file(s) the pixels came from.
-    """
-
-    image: np.ndarray
-    proj: SatelliteProjection
-    center_latlon: tuple[float, float]
-    zoom: int
-    scale: int
-    source: str
-
-    @property
-    def size(self) -> int:
-        """Side ``S`` in pixels."""
-        return int(self.image.shape[1])
-
-    @property
-    def gamma(self) -> float:
-        """Metres per pixel at the reference latitude."""
-        return float(self.proj.gamma)
-
-    @property
-    def c(self) -> tuple[float, float]:
-        """The reference pixel ``(c_u, c_v)``."""
-        cu, cv = self.proj.c.tolist()
-        return float(cu), float(cv)
-
-    def global_ref_px(self) -> tuple[float, float]:
-        """Continuous global pixels (geodesy convention) of the reference point."""
-        gx, gy = latlon_to_pixel(*self.center_latlon, self.zoom, self.scale)
-        return float(gx), float(gy)
-
-    def latlon_to_uv(self, lat: Any, lon: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Crop pixels ``(u, v)`` (pixel-centre convention) of WGS84 points (exact Mercator)."""
-        gx, gy = latlon_to_pixel(
-            np.asarray(lat, np.float64), np.asarray(lon, np.float64), self.zoom, self.scale
-        )
-        rx, ry = self.global_ref_px()
-        cu, cv = self.c
-        return np.asarray(gx - rx + cu), np.asarray(gy - ry + cv)
-
-    def uv_to_latlon(self, u: Any, v: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Inverse of :meth:`latlon_to_uv`."""
-        rx, ry = self.global_ref_px()
-        cu, cv = self.c
-        gx = np.asarray(u, np.float64) - cu + rx
-        gy = np.asarray(v, np.float64) - cv + ry
-        lat, lon = pixel_to_latlon(gx, gy, self.zoom, self.scale)
-        return np.asarray(lat), np.asarray(lon)
-
-    def local_frame(self, alt0: float = 0.0) -> LocalFrame:
-        """The crop's local ENU frame: scaled Mercator at ``center_latlon``, scale cos(lat)."""
-        return LocalFrame(self.center_latlon[0], self.center_latlon[1], alt0)
-
-    def sub_crop(self, x0: int, y0: int, size_px: int) -> SatCrop:
-        """The ``size_px`` window with top-left pixel ``(x0, y0)``; its reference pixel is its
-        own centre ``(size_px - 1) / 2`` and ``center_latlon`` is recomputed exactly."""
-        x0, y0, s = int(x0), int(y0), int(size_px)
-        h, w = self.image.shape[:2]
-        if s < 1 or x0 < 0 or y0 < 0 or x0 + s > w or y0 + s > h:
-            raise SatelliteCoverageError(
-                f"{self.source}: a {s} px window at pixel ({x0}, {y0}) does not fit in the "
-                f"{w} x {h} px crop"
-            )
-        img = self.image[y0 : y0 + s, x0 : x0 + s].copy()
-        half = (s - 1) / 2.0
-        lat, lon = self.uv_to_latlon(x0 + half, y0 + half)
-        return _make_crop(img, (float(lat), float(lon)), self.zoom, self.scale, self.source)
-
-
-def _make_crop(
-    image: np.ndarray, latlon: tuple[float, float], zoom: int, scale: int, source: str
-) -> SatCrop:
-    s = int(image.shape[1])
-    gamma = float(meters_per_pixel(latlon[0], zoom, scale))
-    proj = SatelliteProjection.from_gamma(gamma, s)  # c = (s - 1) / 2, float64
-    return SatCrop(image, proj, (float(latlon[0]), float(latlon[1])), int(zoom), int(scale), source)
-
-
-def center_crop(crop: SatCrop, size_px: int) -> SatCrop:
-    """The ``size_px`` sub-crop whose centre is nearest to ``crop``'s reference pixel.
-
-    The georeference stays exact: the new ``center_latlon`` is the lat/lon of the new centre
-    ``(size_px - 1) / 2`` (within half a pixel of the old reference point when the parities
-    of the sizes differ, identical otherwise).
-    """
-    s = int(size_px)
-    cu, cv = crop.c
-    half = (s - 1) / 2.0
-    x0 = int(math.floor(cu - half + 0.5))
-    y0 = int(math.floor(cv - half + 0.5))
-    return crop.sub_crop(x0, y0, s)
-
-
-def _window_origin(u: float, v: float, size_px: int) -> tuple[int, int]:
-    """Top-left pixel of the ``size_px`` window whose centre is nearest to ``uv``."""
-    half = (size_px - 1) / 2.0
-    return int(math.floor(u - half + 0.5)), int(math.floor(v - half + 0.5))
-
-
-def _check_size(size_px: int) -> int:
-    s = int(size_px)
-    if s < 1 or s != size_px:
-        raise ValueError(f"crop size must be a positive integer number of pixels, got {size_px}")
-    return s
-
-
-def _decode(path: Path, raw: bool = False) -> np.ndarray:
-    """Decode an image file: RGB uint8 (H, W, 3), or as stored (``raw``)."""
-    if not path.is_file():
-        raise DataError(f"{path}: satellite image not found")
-    flag = cv2.IMREAD_UNCHANGED if raw else cv2.IMREAD_COLOR
-    img = cv2.imread(str(path), flag)
-    if img is None:
-        raise DataError(f"{path}: not a readable image (expected a PNG/JPEG satellite image)")
-    if not raw:
-        img = np.ascontiguousarray(img[..., ::-1])  # BGR -> RGB
-    return img
-
-
-class _LRU:
-    """A small LRU cache of decoded images, with hit / decode counters."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = max(int(capacity), 0)
-        self._items: OrderedDict[Any, np.ndarray] = OrderedDict()
-        self.hits = 0
-        self.misses = 0
-
-    def get(self, key: Any, load: Any) -> np.ndarray:
-        if key in self._items:
-            self._items.move_to_end(key)
-            self.hits += 1
-            return self._items[key]
-        self.misses += 1
-        value = load()
-        if self.capacity:
-            self._items[key] = value
-            while len(self._items) > self.capacity:
-                self._items.popitem(last=False)
-        return value
-
-    def info(self) -> dict[str, int]:
-        return {
-            "hits": self.hits,
-            "decodes": self.misses,
-            "size": len(self._items),
-            "capacity": self.capacity,
-        }
-
-    def clear(self) -> None:
-        self._items.clear()
-
-
-def _fmt_latlon(lat: float, lon: float) -> str:
-    return f"({lat:.7f}, {lon:.7f})"
-
-
-# --------------------------------------------------------------------------- the interface
-class SatelliteMap(ABC):
-    """A satellite map that can cut a georeferenced crop around any covered point."""
-
-    zoom: int
-    scale: int
-
-    @abstractmethod
-    def crop(self, lat: float, lon: float, size_px: int) -> SatCrop:
-        """The ``size_px`` crop on the map's pixel grid whose centre is nearest to ``(lat,
-        lon)``; reference pixel ``c = (S - 1) / 2``, ``center_latlon`` its exact lat/lon.
-        Raises :class:`SatelliteCoverageError` when the crop leaves the coverage."""
-
-    @abstractmethod
-    def covers(self, lat: float, lon: float, size_px: int) -> bool:
-        """Whether :meth:`crop` of that point and size lies inside the coverage."""
-
-    def coverage(self) -> str:
-        """A one-line description of what the map covers (for error messages)."""
-        return type(self).__name__
 
 
 # --------------------------------------------------------------------------- XYZ tiles
@@ -530,173 +345,6 @@ class PatchMap:
     def center_crop(crop: SatCrop, size_px: int) -> SatCrop:
         """See the module function :func:`center_crop`."""
         return center_crop(crop, size_px)
-
-
-# --------------------------------------------------------------------------- SIBCL grid tiles
-GRID_NAME_RE = re.compile(
-    r"^satellite_(?P<i>\d+)_lat_(?P<lat>[-+]?[0-9.]+(?:[eE][-+]?\d+)?)"
-    r"_long_(?P<lon>[-+]?[0-9.]+(?:[eE][-+]?\d+)?)_zoom_(?P<zoom>\d+)"
-    r"_size_(?P<w>\d+)x(?P<h>\d+)_scale_(?P<scale>\d+)\.png$"
-)
-GRID_NAME_FORMAT = "satellite_<i>_lat_<lat>_long_<lon>_zoom_<z>_size_<w>x<h>_scale_<s>.png"
-
-
-@dataclass(frozen=True)
-class GridTile:
-    """One SIBCL grid tile: its file and the lat/lon of its centre ``uv = (W - 1) / 2``."""
-
-    index: int
-    path: Path
-    lat: float
-    lon: float
-    zoom: int
-    scale: int
-    width_px: int  # image pixels: size * scale
-    height_px: int
-
-
-def parse_grid_name(path: str | Path) -> GridTile:
-    """Parse ``satellite_<i>_lat_<lat>_long_<lon>_zoom_<z>_size_<w>x<h>_scale_<s>.png``."""
-    path = Path(path)
-    m = GRID_NAME_RE.match(path.name)
-    if m is None:
-        raise DataError(f"{path}: not a SIBCL grid tile name, expected {GRID_NAME_FORMAT}")
-    try:
-        lat, lon = float(m["lat"]), float(m["lon"])
-    except ValueError as err:
-        raise DataError(f"{path}: bad lat/lon in the name, expected {GRID_NAME_FORMAT}") from err
-    if not (-90.0 < lat < 90.0 and -180.0 <= lon <= 180.0):
-        raise DataError(f"{path}: lat {lat}, lon {lon} out of range in the tile name")
-    s = int(m["scale"])
-    return GridTile(
-        int(m["i"]), path, lat, lon, int(m["zoom"]), s, int(m["w"]) * s, int(m["h"]) * s
-    )
-
-
-class GridTileMap(SatelliteMap):
-    """SIBCL's KITTI satellite layout: ``satmap_<z>/satellite_<i>_lat_<lat>_long_<lon>_zoom_<z>
-    _size_640x640_scale_2.png``, 1280 px tiles on a grid, each centred at its ``lat, lon``.
-
-    Georeference: as for static-map downloads, the named lat/lon is at the image centre
-    ``uv = (1280 - 1) / 2 = 639.5`` (SIBCL: ``satellite_ori_size / 2`` in the COLMAP
-    convention) on a Web Mercator raster at (zoom, scale). SIBCL turns a frame's offset from
-    the tile centre into pixels with local ellipsoid radii and a constant metres-per-pixel;
-    here the offset is exact Mercator (``latlon_to_pixel`` differences), which differs from
-    that by ~0.2 % of the offset (< 1 px anywhere in a tile).
-
-    A frame is paired with the tile whose centre is nearest (in Mercator pixels, i.e. local
-    metres; ties go to the lowest index), as SIBCL's ``kitti_cross_view_pair.py`` does with
-    ENU distances. ``root`` is the ``satmap_<z>`` folder or a folder holding it.
-    """
-
-    def __init__(
-        self, root: str | Path, zoom: int = 18, scale: int = 2, cache_tiles: int = 8
-    ) -> None:
-        root = Path(root)
-        self.zoom, self.scale = int(zoom), int(scale)
-        folder = root / f"satmap_{self.zoom}"
-        self.folder = folder if folder.is_dir() else root
-        if not self.folder.is_dir():
-            raise DataError(f"{root}: SIBCL satellite tile folder (satmap_{self.zoom}) not found")
-        pngs = sorted(p for p in self.folder.iterdir() if p.suffix.lower() == ".png")
-        if not pngs:
-            raise DataError(f"{self.folder}: no grid tiles ({GRID_NAME_FORMAT}) found")
-        tiles = [parse_grid_name(p) for p in pngs]
-        for t in tiles:
-            if t.zoom != self.zoom or t.scale != self.scale or t.width_px != t.height_px:
-                raise DataError(
-                    f"{t.path}: expected zoom {self.zoom}, scale {self.scale} and a square "
-                    f"size in the tile name (map opened with zoom {self.zoom}, scale {self.scale})"
-                )
-        self.tiles = sorted(tiles, key=lambda t: t.index)
-        lat = np.array([t.lat for t in self.tiles])
-        lon = np.array([t.lon for t in self.tiles])
-        gx, gy = latlon_to_pixel(lat, lon, self.zoom, self.scale)
-        self._centres_px = np.stack([gx, gy], -1)  # (N, 2) continuous global pixels
-        self._cache = _LRU(cache_tiles)
-
-    def __len__(self) -> int:
-        return len(self.tiles)
-
-    def nearest_tile(self, lat: float, lon: float) -> GridTile:
-        gx, gy = latlon_to_pixel(float(lat), float(lon), self.zoom, self.scale)
-        d2 = (self._centres_px[:, 0] - gx) ** 2 + (self._centres_px[:, 1] - gy) ** 2
-        return self.tiles[int(np.argmin(d2))]
-
-    def nearest(self, lat: float, lon: float) -> tuple[Path, float, float]:
-        """``(path, lat_c, lon_c)`` of the tile whose centre is nearest to ``(lat, lon)``."""
-        t = self.nearest_tile(lat, lon)
-        return t.path, t.lat, t.lon
-
-    def tile_by_name(self, name: str) -> GridTile:
-        """The tile of a file name (e.g. from SIBCL's ``groundview_satellite_pair`` file)."""
-        for t in self.tiles:
-            if t.path.name == Path(name).name:
-                return t
-        raise DataError(f"{self.folder / Path(name).name}: grid tile not found")
-
-    def image(self, tile: GridTile) -> np.ndarray:
-        """The decoded tile image (cached), checked against the size in its name."""
-
-        def load() -> np.ndarray:
-            img = _decode(tile.path)
-            if img.shape[:2] != (tile.height_px, tile.width_px):
-                raise DataError(
-                    f"{tile.path}: image is {img.shape[1]} x {img.shape[0]} px, expected "
-                    f"{tile.width_px} x {tile.height_px} (size x scale in its name)"
-                )
-            return img
-
-        return self._cache.get(tile.index, load)
-
-    def cache_info(self) -> dict[str, int]:
-        return self._cache.info()
-
-    def _window_in(self, tile: GridTile, lat: float, lon: float, s: int) -> tuple[int, int]:
-        gx, gy = latlon_to_pixel(float(lat), float(lon), self.zoom, self.scale)
-        cx, cy = latlon_to_pixel(tile.lat, tile.lon, self.zoom, self.scale)
-        c = (tile.width_px - 1) / 2.0
-        return _window_origin(c + float(gx - cx), c + float(gy - cy), s)
-
-    def _fits(self, tile: GridTile, x0: int, y0: int, s: int) -> bool:
-        return x0 >= 0 and y0 >= 0 and x0 + s <= tile.width_px and y0 + s <= tile.height_px
-
-    def covers(self, lat: float, lon: float, size_px: int) -> bool:
-        s = _check_size(size_px)
-        tile = self.nearest_tile(lat, lon)
-        return self._fits(tile, *self._window_in(tile, lat, lon, s), s)
-
-    def coverage(self) -> str:
-        lat = [t.lat for t in self.tiles]
-        lon = [t.lon for t in self.tiles]
-        return (
-            f"{len(self.tiles)} grid tiles of {self.tiles[0].width_px} px in {self.folder}, "
-            f"centres lat {min(lat):.6f}..{max(lat):.6f}, lon {min(lon):.6f}..{max(lon):.6f}"
-        )
-
-    def crop_in_tile(self, tile: GridTile, lat: float, lon: float, size_px: int) -> SatCrop:
-        """:meth:`crop` from a given tile (e.g. SIBCL's precomputed pairing)."""
-        s = _check_size(size_px)
-        x0, y0 = self._window_in(tile, lat, lon, s)
-        if not self._fits(tile, x0, y0, s):
-            raise SatelliteCoverageError(
-                f"satellite crop of {s} px around {_fmt_latlon(lat, lon)} does not fit in the "
-                f"nearest grid tile {tile.path} ({tile.width_px} px centred at "
-                f"{_fmt_latlon(tile.lat, tile.lon)}; window top-left at pixel ({x0}, {y0})); "
-                f"{self.coverage()}"
-            )
-        img = self.image(tile)[y0 : y0 + s, x0 : x0 + s].copy()
-        c = (tile.width_px - 1) / 2.0
-        cx, cy = latlon_to_pixel(tile.lat, tile.lon, self.zoom, self.scale)
-        half = (s - 1) / 2.0
-        la, lo = pixel_to_latlon(
-            float(cx) + x0 + half - c, float(cy) + y0 + half - c, self.zoom, self.scale
-        )
-        src = f"{tile.path} window ({x0}, {y0}) {s} px"
-        return _make_crop(img, (float(la), float(lo)), self.zoom, self.scale, src)
-
-    def crop(self, lat: float, lon: float, size_px: int) -> SatCrop:
-        return self.crop_in_tile(self.nearest_tile(lat, lon), lat, lon, size_px)
 
 
 __all__ = [
