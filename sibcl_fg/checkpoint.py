@@ -23,6 +23,10 @@ target (a crash mid-write leaves the previous checkpoint intact). :func:`load_ch
 ``weights_only=True`` or not of this format. :func:`load_state_checked` loads a state dict into
 a model and raises :class:`CheckpointError` listing the missing, unexpected and mismatched
 keys (with shapes) and the model config keys that differ from the checkpoint's.
+
+The commands find and load their model here: :func:`resolve_checkpoint` (a path as given, else
+the bundled :data:`DEFAULT_CHECKPOINT`), :func:`model_config_of` (the checkpoint's model config
+with overrides) and :func:`load_model` (the model with its weights, in eval mode on a device).
 """
 
 from __future__ import annotations

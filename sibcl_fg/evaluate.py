@@ -5,9 +5,9 @@ of the final pose are the components of the CAMERA position error along the true
 right (lateral) and forward (longitudinal) axes on the ground, and the wrapped yaw difference in
 degrees (REFERENCE.md, Table I). Outputs in ``out_dir``:
 
-* ``metrics.json``: :func:`sibcl_fg.eval.metrics.metrics_dict` of the final errors (the issue's
-  keys ``n_frames``, ``n_failed``, ``lateral``, ``longitudinal``, ``yaw``, ``runtime_ms``; extras
-  ``p90``, ``mean``, ``max``, ``initial``, ``improvement_p90``, ``meta``).
+* ``metrics.json``: :func:`sibcl_fg.eval.metrics.metrics_dict` of the final errors (the required
+  keys ``n_frames``, ``n_failed``, ``lateral``, ``longitudinal``, ``yaw``, ``runtime_ms``;
+  extras ``p90``, ``mean``, ``max``, ``initial``, ``improvement_p90``, ``meta``).
 * ``per_frame.csv``: one row per split frame in split order, columns
   :data:`sibcl_fg.eval.per_frame.CSV_COLUMNS`.
 * ``config.yaml``: the resolved :class:`EvalConfig` and the model config used.
@@ -219,17 +219,9 @@ def _write_results(
     save_config({"eval": to_dict(cfg), "model": to_dict(model_cfg)}, out)
 
 
-# The train and smooth commands still import these from here; their homes are
-# sibcl_fg.runtime, sibcl_fg.checkpoint and sibcl_fg.eval.single_frame.
+# pipeline.py (being replaced by sibcl_fg.sequential) still imports _model_config,
+# resolve_checkpoint and resolve_device from here; their homes are sibcl_fg.checkpoint and
+# sibcl_fg.runtime.
 _model_config = model_config_of
 
-__all__ = [
-    "EvalConfig",
-    "evaluate",
-    "metrics_of_records",
-    "resolve_checkpoint",
-    "resolve_device",
-    "resolve_eval_config",
-    "run_frames",
-    "setup_distributed",
-]
+__all__ = ["EvalConfig", "evaluate", "resolve_checkpoint", "resolve_device", "resolve_eval_config"]
