@@ -54,9 +54,33 @@ def _setup_logging(verbose: bool) -> None:
     )
 
 
+RUN_FILES = {
+    "evaluate": ("metrics.json", "per_frame.csv"),
+    "smooth": ("summary.json", "frames.csv", "trajectory.csv", "progress.npz", "INCOMPLETE"),
+}
+"""Files that make an ``--out`` folder an earlier run of the same command (a rerun replaces
+it)."""
+
+
+def _check_out(out: Path, command: str) -> None:
+    """Refuse an ``--out`` folder holding another kind of run (a training, a smooth run for
+    ``evaluate``, ...): writing there would replace its ``config.yaml``."""
+    from sibcl_fg.errors import OutputError
+
+    if not (out / "config.yaml").is_file():
+        return
+    if any((out / name).exists() for name in RUN_FILES[command]):
+        return
+    raise OutputError(
+        f"{out}: holds the config.yaml of another run (not a {command} run); choose another --out"
+    )
+
+
 def _out_dir(out: Path | None, command: str) -> tuple[Path, Path | None]:
-    """``out``, or a new ``outputs/<command>/<timestamp>/`` (and its base for ``latest``)."""
+    """``out`` (refused when it holds another kind of run: :func:`_check_out`), or a new
+    ``outputs/<command>/<timestamp>/`` (and its base for ``latest``)."""
     if out is not None:
+        _check_out(out, command)
         return out, None
     from sibcl_fg.io import timestamped_dir
 
