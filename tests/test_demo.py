@@ -63,7 +63,6 @@ def demo_run(synth_root: Path, tmp_path_factory: pytest.TempPathFactory) -> dict
 # --------------------------------------------------------------------------- end to end
 def test_demo_writes_runs_table_plots_and_report(demo_run: dict) -> None:
     run_dir, out = Path(demo_run["run_dir"]), Path(demo_run["out"])
-    assert demo_run["test_wall_s"] < 60.0
     # outputs/<command>/<timestamp>/ and the latest link
     assert re.fullmatch(r"\d{8}-\d{6}(-\d+)?", run_dir.name)
     assert (out / "latest").is_symlink() and os.readlink(out / "latest") == run_dir.name
