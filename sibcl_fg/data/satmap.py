@@ -67,6 +67,19 @@ from sibcl_fg.geometry.geodesy import (
 )
 
 
+# --------------------------------------------------------------------------- crops
+def window_crop(
+    image: np.ndarray, gx0: int, gy0: int, zoom: int, scale: int, source: str
+) -> SatCrop:
+    """The :class:`SatCrop` of ``image``, a square window of the map's pixel grid (zoom
+    ``zoom``, tile scale ``scale``) whose top-left pixel is the global pixel ``(gx0, gy0)``
+    (e.g. a slice of :meth:`XyzTileMap.read_window`); ``source`` names it in messages."""
+    s = int(image.shape[1])
+    # The window's centre (S - 1) / 2 is at continuous global pixel gx0 + S / 2.
+    lat_c, lon_c = pixel_to_latlon(gx0 + s / 2.0, gy0 + s / 2.0, zoom, scale)
+    return _make_crop(image, (float(lat_c), float(lon_c)), zoom, scale, source)
+
+
 # --------------------------------------------------------------------------- XYZ tiles
 class XyzTileMap(SatelliteMap):
     """Slippy-map tiles ``root/{z}/{x}/{y}<suffix>`` (``256 * scale`` px each), stitched.
@@ -240,10 +253,8 @@ class XyzTileMap(SatelliteMap):
                 f"missing tile(s) {shown}{more}; {self.coverage()}"
             )
         img = self.read_window(gx0, gy0, s, s)
-        # The window's centre (S - 1) / 2 is at continuous global pixel gx0 + S / 2.
-        lat_c, lon_c = pixel_to_latlon(gx0 + s / 2.0, gy0 + s / 2.0, self.zoom, self.scale)
         src = f"{self.root}/{self.zoom}/{{x}}/{{y}}{self.suffix} window ({gx0}, {gy0}) {s} px"
-        return _make_crop(img, (float(lat_c), float(lon_c)), self.zoom, self.scale, src)
+        return window_crop(img, gx0, gy0, self.zoom, self.scale, src)
 
 
 # --------------------------------------------------------------------------- per-frame patches
@@ -359,4 +370,5 @@ __all__ = [
     "XyzTileMap",
     "center_crop",
     "parse_grid_name",
+    "window_crop",
 ]
