@@ -413,16 +413,21 @@ def smooth(
     out: Path = typer.Option(
         None, "--out", help="Output folder (default: outputs/smooth/<timestamp>, + latest)."
     ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Go on from OUT/progress.npz, left by a killed run of OUT."
+    ),
 ) -> None:
     """Sequential localization of one drive: KISS-ICP odometry + SIBCL fixes fused in GTSAM.
 
     Writes OUT/trajectory.csv, frames.csv, trajectory_kitti.txt, trajectory_tum.txt,
-    summary.json and config.yaml.
+    summary.json and config.yaml. Every checkpoint_every_frames frames (200) the progress
+    is saved in OUT/progress.npz; --resume with the same config goes on from it. OUT holds
+    the file INCOMPLETE until the run is complete.
     """
     import json
 
-    from sibcl_fg.pipeline import load_smooth_config
-    from sibcl_fg.pipeline import smooth as run_smooth
+    from sibcl_fg.sequential import load_smooth_config
+    from sibcl_fg.sequential import smooth as run_smooth
 
     cfg = load_smooth_config(
         config,
@@ -433,8 +438,10 @@ def smooth(
         checkpoint=str(checkpoint) if checkpoint else None,
     )
     _check_world(Path(cfg.root))
+    if resume and out is None:
+        raise typer.BadParameter("--resume needs the --out of the interrupted run")
     out, base = _out_dir(out, "smooth")
-    summary = run_smooth(cfg, out)
+    summary = run_smooth(cfg, out, resume=resume)
     _update_latest(base, out)
     m = summary["metrics"]
     typer.echo(
@@ -489,7 +496,7 @@ def calibrate(
     import json
 
     from sibcl_fg.io import atomic_write_text
-    from sibcl_fg.pipeline import calibrate_fixes
+    from sibcl_fg.sequential import calibrate_fixes
 
     result = calibrate_fixes(list(run))
     atomic_write_text(out, json.dumps(result, indent=2) + "\n")

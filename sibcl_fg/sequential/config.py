@@ -1,0 +1,117 @@
+"""What ``sibcl-fg smooth`` runs: :class:`SmoothConfig` and its loader.
+
+Defaults <- a YAML file <- the command's options <- ``key=value`` overrides, through the one
+loader :func:`sibcl_fg.config.load_config` (strict keys, typed values, range checks naming the
+dotted key).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sibcl_fg.config import (
+    ConfigError,
+    check_nested_range,
+    check_range,
+    load_config,
+    to_dict,
+)
+from sibcl_fg.data.build import SampleConfig
+from sibcl_fg.fusion.config import FusionConfig
+from sibcl_fg.odometry.kiss import KissConfig
+
+from .modes import MODES
+
+
+def _default_sample() -> SampleConfig:
+    return SampleConfig(image_size=(624, 192))
+
+
+@dataclass
+class SmoothConfig:
+    """What ``sibcl-fg smooth`` runs; every field can be set as ``key=value``."""
+
+    mode: str = "offline"  # odometry | single | online | offline (sequential.modes)
+    root: Path = Path("data")  # the dataset root: raw_data/<date>/<drive>/ and the tiles
+    drive: str = ""  # <date>_drive_<NNNN>_sync
+    checkpoint: str = ""  # the SIBCL model ("" = the bundled default)
+    model: dict[str, Any] = field(default_factory=dict)  # overrides of the checkpoint's model
+    sample: SampleConfig = field(default_factory=_default_sample)  # image px, points, crop px
+    kiss: KissConfig = field(default_factory=KissConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    sat_tiles: str = "tiles"  # XYZ tile folder (relative to root, or absolute)
+    sat_zoom: int = 18  # slippy-map zoom of the tiles
+    sat_scale: int = 2  # tile scale (512 px tiles)
+    sat_window_px: int = 768  # px, side of a cached satellite feature window
+    sat_window_step_px: int = 256  # px, grid of the cached windows
+    sat_cache_windows: int = 4  # windows kept
+    start: int = 0  # first frame index
+    stop: int | None = None  # one past the last frame index (None: the whole drive)
+    step: int = 1  # frame step
+    # s after frame 0, [[t0, t1], ...]: windows without any fix (a simulated outage)
+    outages_s: list[list[float]] = field(default_factory=list)
+    # simulated gross outliers (robustness tests): this fraction of the fixes is moved by a
+    # random 5-30 m (fix_outlier_range_m) in a random direction, seeded per frame
+    fix_outlier_fraction: float = 0.0
+    fix_outlier_range_m: list[float] = field(default_factory=lambda: [5.0, 30.0])
+    # JSON with the fitted "cov_scale" of the fixes (sibcl-fg calibrate); "auto": the
+    # checkpoint's <name>_calib.json when it exists; "": none. Multiplies fusion.fix.cov_scale.
+    calibration: str = "auto"
+    # frames between two saves of the progress (OUT/progress.npz) that --resume continues
+    # from after a killed run (0: never saved)
+    checkpoint_every_frames: int = 200
+    device: str = "auto"  # auto | cpu | cuda
+    progress: bool = True  # tqdm bar
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError(f"mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        check_range("start", self.start, ge=0)
+        check_range("stop", self.stop, ge=0, none_ok=True)
+        if self.stop is not None and self.stop <= self.start:
+            raise ConfigError(f"stop: must be > start ({self.start}), got {self.stop}")
+        check_range("step", self.step, ge=1)
+        check_range("fix_outlier_fraction", self.fix_outlier_fraction, ge=0, le=1)
+        check_range("checkpoint_every_frames", self.checkpoint_every_frames, ge=0)
+        check_nested_range(self.model, "solver.iterations", "model", ge=1)
+        if self.sat_window_px < self.sample.sat_size_px + self.sat_window_step_px - 1:
+            raise ConfigError(
+                f"sat_window_px={self.sat_window_px}: must be >= sample.sat_size_px + "
+                f"sat_window_step_px - 1 = {self.sample.sat_size_px + self.sat_window_step_px - 1}"
+                " so that every crop lies inside one window"
+            )
+
+
+def _as_override(key: str, value: Any) -> str:
+    """``key=<value as YAML>``: a command option as one override (YAML reads it back as the
+    same value; a mapping deep-merges into the file's like any override)."""
+    text = yaml.safe_dump(to_dict(value), default_flow_style=True, width=math.inf, sort_keys=False)
+    return f"{key}={text}"
+
+
+def load_smooth_config(
+    path: str | Path | None, overrides: list[str] | tuple[str, ...] = (), **fields: Any
+) -> SmoothConfig:
+    """Defaults <- YAML ``path`` <- ``fields`` (the command's options; None: not given) <-
+    ``key=value`` overrides. A value that does not fit raises ``ConfigError`` starting with
+    ``"<path>: smooth config: "``; an unreadable file or a malformed override with the
+    loader's own message."""
+    options = [_as_override(k, v) for k, v in fields.items() if v is not None]
+    where = f"{path}: " if path is not None else ""
+    try:
+        return load_config(SmoothConfig, path, [*options, *overrides])
+    except ConfigError as err:
+        cause = err.__cause__
+        if not isinstance(cause, ConfigError):  # the file or an override itself
+            raise
+        raise ConfigError(f"{where}smooth config: {cause}") from cause
+    except TypeError as err:
+        raise ConfigError(f"{where}smooth config: {err}") from err
+
+
+__all__ = ["SmoothConfig", "load_smooth_config"]

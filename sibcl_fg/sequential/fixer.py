@@ -1,0 +1,166 @@
+"""The SIBCL satellite fix of one frame: the model, the crop around the prior, the refinement.
+
+:func:`load_model` builds the model of a smooth config. :class:`SatelliteFixer` turns a frame
+and its prior into a fix (pose and the solver's covariance in the drive's local frame) or a
+status saying why there is none: the crop comes from the cached satellite windows around the
+prior (never the truth); the LiDAR points used are those inside it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sibcl_fg.data.build import RawFrame, build_sample
+from sibcl_fg.data.sample import collate_samples
+from sibcl_fg.data.sampling import frame_rng
+from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError
+from sibcl_fg.geometry.geodesy import LocalFrame
+
+from .config import SmoothConfig
+from .records import FrameRecord
+from .satcache import SatFeatureCache
+
+log = logging.getLogger(__name__)
+
+SEARCH_MIN_WINDOW_M = 3.0
+"""m: the smallest half window of the search around a fused prior."""
+
+OUTLIER_STREAM = 7
+"""Random stream of :func:`~sibcl_fg.data.sampling.frame_rng` for the simulated outliers."""
+
+
+def load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
+    """The SIBCL model of ``cfg.checkpoint`` (or the bundled one) with ``cfg.model`` overrides,
+    in eval mode on ``cfg.device``: ``(model, checkpoint path, device)``."""
+    from sibcl_fg.checkpoint import (
+        load_checkpoint,
+        load_state_checked,
+        model_config_of,
+        resolve_checkpoint,
+    )
+    from sibcl_fg.models import SIBCLModel
+    from sibcl_fg.runtime import resolve_device
+
+    path = resolve_checkpoint(cfg.checkpoint or None)
+    ckpt = load_checkpoint(path, map_location="cpu")
+    model_cfg = model_config_of(ckpt, cfg.model)
+    model = SIBCLModel(model_cfg)
+    diffs = load_state_checked(model, ckpt, model_cfg, source=path)
+    if diffs:
+        log.info("model config differs from the checkpoint's: %s", "; ".join(diffs))
+    device = resolve_device(cfg.device)
+    model.to(device).eval()
+    return model, path, device
+
+
+def search_window(model: Any, rec: Any, crop: Any) -> torch.Tensor | None:
+    """(1,) half window of the search: 3 sigma of the prior's position covariance, at least
+    :data:`SEARCH_MIN_WINDOW_M`, at most the crop's half side less 5 m (None: the model's
+    configured window, e.g. the paper's prior box of frame 0 or mode single)."""
+    if getattr(model.cfg, "mode", "lm") != "search" or rec.prior_cov is None:
+        return None
+    C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
+    if not np.all(np.isfinite(C)):
+        return None
+    sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
+    half = crop.gamma * crop.size / 2.0 - 5.0
+    w = min(max(3.0 * sigma, SEARCH_MIN_WINDOW_M), half)
+    return torch.tensor([w], dtype=torch.float64)
+
+
+def _to_local(frame: LocalFrame, crop: SatCrop, pose_crop: np.ndarray) -> np.ndarray:
+    """A pose (east, north, yaw) in the crop's local frame -> the drive's local frame."""
+    lat, lon, _ = crop.local_frame().to_latlon(np.array([pose_crop[0], pose_crop[1]]))
+    en = np.asarray(frame.to_local(float(lat), float(lon)), np.float64)
+    return np.array([en[0], en[1], float(pose_crop[2])])
+
+
+class SatelliteFixer:
+    """SIBCL fixes of the frames of one drive (``model`` on ``device``, ``calib`` the drive's
+    KITTI calibration, ``frame`` its local frame); per-stage seconds add up in ``timing``."""
+
+    def __init__(
+        self,
+        cfg: SmoothConfig,
+        model: Any,
+        cache: SatFeatureCache,
+        calib: Any,
+        frame: LocalFrame,
+        device: torch.device,
+        timing: dict[str, float],
+    ) -> None:
+        self.cfg, self.model, self.cache = cfg, model, cache
+        self.calib, self.frame, self.device, self.timing = calib, frame, device, timing
+
+    def refine(self, fr: Any, rec: FrameRecord, key: str) -> None:
+        """One SIBCL refinement of frame ``fr`` from ``rec.prior``; fills ``rec.fix``,
+        ``fix_cov``, ``fix_failed``, ``fix_quality`` and ``status`` (``fix``, ``failed`` or
+        ``no_coverage``)."""
+        t0 = time.perf_counter()
+        lat_p, lon_p, _ = self.frame.to_latlon(np.array([rec.prior[0], rec.prior[1]]))
+        g0 = self.cache.gafe_ms
+        try:
+            crop, levels = self.cache.crop(float(lat_p), float(lon_p), self.cfg.sample.sat_size_px)
+        except SatelliteCoverageError as err:
+            log.warning("frame %s: %s", fr.name, err)
+            rec.status = "no_coverage"
+            self.timing["sample_s"] += time.perf_counter() - t0
+            return
+        gafe_window_s = (self.cache.gafe_ms - g0) / 1e3
+        self.timing["gafe_s"] += gafe_window_s
+        batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
+        self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
+        pred = self.model.predict(batch, levels, search_window(self.model, rec, crop))
+        self.timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3
+        self.timing["lm_s"] += pred["timing"]["lm_ms"] / 1e3
+        self._read_prediction(pred, crop, rec)
+
+    def _sample(
+        self, fr: Any, crop: SatCrop, key: str, prior_latlon_yaw: tuple[float, float, float]
+    ) -> Any:
+        """The model's batch of one frame: image, LiDAR points inside the crop, the prior."""
+        calib = self.calib
+        lat, lon, _, roll, pitch, yaw = (float(v) for v in fr.oxts[:6])
+        raw = RawFrame(
+            image_rgb=fr.image, K=calib.K, points_velo=fr.points, T_velo2cam=calib.T_velo2cam2,
+            T_cam2imu=calib.T_cam2imu, lat=lat, lon=lon, roll=roll, pitch=pitch, yaw=yaw,
+            sat=crop, timestamp=fr.timestamp, ids={"key": key, "frame": fr.name},
+        )  # fmt: skip
+        sample = build_sample(raw, self.cfg.sample, init_latlon_yaw=prior_latlon_yaw)
+        return collate_samples([sample]).to(self.device)
+
+    def _read_prediction(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
+        """The model's output -> the record's fix in the drive's local frame, or ``failed``."""
+        pose_crop = pred["pose"][0].detach().cpu().double().numpy()
+        failed = bool(pred["failed"][0])
+        cov = pred["covariance"][0].detach().cpu().double().numpy()
+        rec.fix_failed = failed
+        rec.fix_quality = float(pred["quality"][0]) if pred.get("quality") is not None else 1.0
+        if failed or not np.all(np.isfinite(pose_crop)):
+            rec.status = "failed"
+            return
+        fix = _to_local(self.frame, crop, pose_crop)
+        fix[2] = math.remainder(fix[2], 2 * math.pi)
+        rec.fix, rec.fix_cov = fix, cov
+        rec.status = "fix"
+
+    def inject_outlier(self, rec: FrameRecord, key: str) -> None:
+        """Replace the fix by a gross outlier with probability ``fix_outlier_fraction`` (the
+        covariance is kept: the fusion must notice by itself)."""
+        rng = frame_rng(key, self.cfg.sample.init.seed, stream=OUTLIER_STREAM)
+        if rng.uniform() >= self.cfg.fix_outlier_fraction:
+            return
+        lo, hi = (float(v) for v in self.cfg.fix_outlier_range_m)
+        r, phi = rng.uniform(lo, hi), rng.uniform(0.0, 2.0 * math.pi)
+        rec.fix = rec.fix + np.array([r * math.cos(phi), r * math.sin(phi), 0.0])
+        rec.outlier = True
+
+
+__all__ = ["SEARCH_MIN_WINDOW_M", "SatelliteFixer", "load_model", "search_window"]

@@ -1,0 +1,439 @@
+"""The sequential localizer: KISS-ICP odometry + per-frame SIBCL satellite fixes, fused in GTSAM.
+
+:class:`SequentialLocalizer` runs one drive of a KITTI raw layout (the synthetic world writes
+it) in one of the modes of :mod:`sibcl_fg.sequential.modes`. Per frame, in order::
+
+    load -> truth -> odometry -> prior -> fix -> fuse    (once at the end: batch, evaluate, write)
+
+* truth: the OXTS pose, used only to score the result;
+* odometry: the KISS-ICP step from the previous frame (none after a skipped frame: the fusion
+  bridges it with constant velocity);
+* prior: where the refinement starts. Frame 0 (every frame without fusion) starts from a prior
+  sampled like the paper's (``sample.init``, seeded per frame); later frames from the fused
+  estimate of the previous frame composed with the odometry step;
+* fix: the SIBCL refinement from the prior (:mod:`sibcl_fg.sequential.fixer`), none inside a
+  simulated outage;
+* fuse: the fix (pose and the solver's covariance, scaled and floored, :mod:`sibcl_fg.fusion`)
+  gated and added as a robust ``PriorFactorPose2`` to iSAM2; every estimate uses only the past;
+* batch: Levenberg-Marquardt over the whole graph (odometry, bridges and the fixes the online
+  pass used);
+* evaluate and write: :mod:`sibcl_fg.sequential.summary`, :mod:`sibcl_fg.sequential.writer`.
+
+Every ``checkpoint_every_frames`` frames the progress is saved (:mod:`sibcl_fg.sequential.
+progress`); ``run(out, resume=True)`` goes on from it. The run folder holds the ``INCOMPLETE``
+marker (:mod:`sibcl_fg.io`) from its first file until the last one is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sibcl_fg.data.kitti import KittiSequence, SequenceFrame
+from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
+from sibcl_fg.data.satmap import XyzTileMap
+from sibcl_fg.errors import ConfigError, DataError
+from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, smooth_batch
+from sibcl_fg.fusion.calibration import apply_calibration
+from sibcl_fg.geometry.map_pose import MapPose
+from sibcl_fg.io import mark_complete, mark_incomplete
+from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
+
+from . import progress as P
+from .config import SmoothConfig
+from .fixer import SatelliteFixer, load_model
+from .modes import MODES
+from .records import FrameRecord, stack
+from .satcache import SatFeatureCache
+from .summary import SmoothResult, build_summary
+from .writer import write_outputs
+
+log = logging.getLogger(__name__)
+
+STAGES = ("load_s", "odometry_s", "sample_s", "gafe_s", "lm_s", "fusion_s", "batch_s")
+"""Stages of ``summary.json["timing_s"]`` (seconds summed over the frames)."""
+
+NO_FIX_STATUSES = ("outage", "no_coverage", "failed")
+"""Statuses that say why a frame has no fix; the fusion's decision does not replace them."""
+
+
+def planar_truth(T_imu2enu: np.ndarray) -> np.ndarray:
+    """(east, north, yaw) of an IMU pose (4, 4) (yaw = heading of the x axis)."""
+    return np.array(
+        [T_imu2enu[0, 3], T_imu2enu[1, 3], math.atan2(T_imu2enu[1, 0], T_imu2enu[0, 0])]
+    )
+
+
+def prior_box_covariance(init: InitPoseConfig) -> np.ndarray:
+    """Covariance (m^2, rad^2) of a uniform prior box: sigma = half-width / sqrt(3)."""
+    s_xy = max(init.lateral_m, init.longitudinal_m) / math.sqrt(3.0)
+    s_yaw = math.radians(init.yaw_deg) / math.sqrt(3.0)
+    return np.diag([s_xy**2, s_xy**2, s_yaw**2])
+
+
+@dataclass
+class _Odometry:
+    """The KISS-ICP pose of the last registered scan and the IMU attitude of its frame."""
+
+    T: np.ndarray | None = None
+    roll_pitch: np.ndarray | None = None
+
+
+@dataclass
+class _Drive:
+    """The opened drive: its frames, calibration and local frame."""
+
+    seq: KittiSequence
+    calib: Any
+    frame: Any  # LocalFrame
+    date: str
+
+
+@dataclass
+class _Model:
+    """The model side of a run with fixes (all None without)."""
+
+    model: Any = None
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    cache: SatFeatureCache | None = None
+    fixer: SatelliteFixer | None = None
+    calibration: dict[str, Any] | None = None
+
+
+class SequentialLocalizer:
+    """One sequential run (module docstring) of ``cfg`` with ``model`` (default: load
+    ``cfg.checkpoint`` or the bundled model; not needed in mode odometry); ``checkpoint_path``:
+    the file it came from (recorded, and where ``calibration: auto`` looks for
+    ``<name>_calib.json``). ``cfg`` is never changed."""
+
+    def __init__(
+        self, cfg: SmoothConfig, model: Any = None, checkpoint_path: str | Path | None = None
+    ) -> None:
+        self.cfg = cfg
+        self.mode = MODES[cfg.mode]
+        self.checkpoint = Path(checkpoint_path) if checkpoint_path is not None else None
+        self._given_model = model
+
+    # ------------------------------------------------------------------ the contents page
+    def run(self, out_dir: str | Path, resume: bool = False) -> dict[str, Any]:
+        """Localize every selected frame of the drive, write the outputs into ``out_dir``;
+        returns the summary (also ``summary.json``). ``resume``: go on from the progress a
+        killed run left in ``out_dir``."""
+        self._open(Path(out_dir), resume)
+        for index in self._remaining():
+            fr = self._load(index)
+            if fr is not None:
+                rec = self._truth(fr)
+                delta = self._odometry(fr, rec)
+                self._prior(rec, delta)
+                self._fix(fr, rec)
+                self._fuse(rec)
+                self.state.records.append(rec)
+            self._advance()
+        self._batch_smooth()
+        result = self._evaluate()
+        self._write(result)
+        return result.summary
+
+    # ------------------------------------------------------------------ opening
+    def _open(self, out: Path, resume: bool) -> None:
+        self.t_all = time.perf_counter()
+        self.out = out
+        self.progress_path = out / P.PROGRESS_FILE
+        self.state = P.Progress(P.plain_config(self.cfg), timing=dict.fromkeys(STAGES, 0.0))
+        self.drive = self._open_drive()
+        self.run_cfg = self.cfg  # with the fix calibration applied (_open_model)
+        self.m = self._open_model()
+        self.kiss = KissOdometry(self.cfg.kiss) if self.mode.odometry else None
+        self.odo = _Odometry()
+        self.prior_cov0 = prior_box_covariance(self.cfg.sample.init)
+        self.smoother: OnlineSmoother | None = None
+        self._cache_before: dict[str, int] = {}  # satellite window counts before a resume
+        if resume and self.progress_path.is_file():
+            self._resume()
+        elif resume:
+            log.info("%s: no progress to resume, starting from the first frame", out)
+        elif self.progress_path.is_file():
+            log.warning("%s: the progress of an earlier run is discarded (no --resume)", out)
+            self.progress_path.unlink()
+
+    def _open_drive(self) -> _Drive:
+        cfg = self.cfg
+        if "_drive_" not in cfg.drive:
+            raise ConfigError(f"drive: expected <date>_drive_<NNNN>_sync, got {cfg.drive!r}")
+        date, rest = cfg.drive.split("_drive_", 1)
+        root = Path(cfg.root)
+        raw = root / "raw_data" if (root / "raw_data").is_dir() else root
+        seq = KittiSequence(raw, date, rest[:4], start=cfg.start, stop=cfg.stop, step=cfg.step,
+                            verify_images=self.mode.image_check)  # fmt: skip
+        if len(seq) < 2:
+            raise DataError(
+                f"{seq.drive.path}: {len(seq)} frame(s) selected; the sequential localizer "
+                "needs >= 2"
+            )
+        frame = seq.frame
+        if frame is None:
+            raise DataError(
+                f"{seq.drive.path}: no readable OXTS packet (the local frame needs one)"
+            )
+        return _Drive(seq, seq.drive.calib, frame, date)
+
+    def _open_model(self) -> _Model:
+        """The model, the fix calibration, the satellite feature cache and the fixer."""
+        if not self.mode.fixes:
+            return _Model()
+        cfg, model = self.cfg, self._given_model
+        if model is None:
+            model, self.checkpoint, device = load_model(cfg)
+        else:
+            device = next(model.parameters()).device
+        fusion, calibration = apply_calibration(cfg.fusion, cfg.calibration, self.checkpoint)
+        self.run_cfg = dataclasses.replace(cfg, fusion=fusion)
+        tiles = XyzTileMap(Path(cfg.root) / cfg.sat_tiles, cfg.sat_zoom, cfg.sat_scale)
+        cache = SatFeatureCache(model, tiles, cfg.sat_window_px, cfg.sat_window_step_px, device,
+                                cfg.sat_cache_windows)  # fmt: skip
+        fixer = SatelliteFixer(self.run_cfg, model, cache, self.drive.calib, self.drive.frame,
+                               device, self.state.timing)  # fmt: skip
+        return _Model(model, device, cache, fixer, calibration)
+
+    # ------------------------------------------------------------------ per frame
+    def _remaining(self) -> Any:
+        """The frame indices still to do, with a progress bar."""
+        from tqdm import tqdm
+
+        indices = self.drive.seq.indices
+        return tqdm(indices[self.state.done :], desc=f"smooth {self.cfg.mode}", unit="frame",
+                    initial=self.state.done, total=len(indices),
+                    disable=not self.cfg.progress)  # fmt: skip
+
+    def _load(self, index: int) -> SequenceFrame | None:
+        """Frame ``index``, or None (recorded, with a warning) when it cannot be read."""
+        t0 = time.perf_counter()
+        try:
+            fr = self.drive.seq.load(index)
+        except DataError as err:
+            log.warning("skipping frame %d of %s: %s", index, self.drive.seq.drive.name, err)
+            self.state.skipped.append((index, str(err)))
+            self.state.prev_ok = False
+            fr = None
+        self.state.timing["load_s"] += time.perf_counter() - t0
+        return fr
+
+    def _truth(self, fr: SequenceFrame) -> FrameRecord:
+        """The frame's record with its truth (used only to score the result)."""
+        assert fr.oxts is not None and fr.T_imu2enu is not None
+        if self.state.t_first is None:
+            self.state.t_first = fr.timestamp
+        return FrameRecord(fr.index, fr.name, fr.timestamp, planar_truth(fr.T_imu2enu),
+                           np.asarray(fr.oxts[3:5], np.float64),
+                           float(fr.T_imu2enu[2, 3]))  # fmt: skip
+
+    def _key(self, rec: FrameRecord) -> str:
+        """The frame's key: seeds its sampled prior and its simulated outlier."""
+        return f"{self.drive.date}/{self.cfg.drive}/{rec.name}.png"
+
+    def _odometry(self, fr: SequenceFrame, rec: FrameRecord) -> np.ndarray | None:
+        """Register the scan; the planar step from the previous frame (None: no odometry, the
+        first frame, or the frame after a skipped one)."""
+        if self.kiss is None:
+            return None
+        t0 = time.perf_counter()
+        T = self.kiss.register(fr.points[:, :3], fr.time_frac)
+        delta = None
+        if self.odo.T is not None and self.state.prev_ok:
+            poses, rp = np.stack([self.odo.T, T]), np.stack([self.odo.roll_pitch, rec.roll_pitch])
+            delta = planar_deltas(poses, self.drive.calib.T_velo2imu, rp)[0]
+        self.odo = _Odometry(T, rec.roll_pitch)
+        self.state.prev_ok = True
+        self.state.timing["odometry_s"] += time.perf_counter() - t0
+        return delta
+
+    def _prior(self, rec: FrameRecord, delta: np.ndarray | None) -> None:
+        """Where the refinement starts: the paper's sampled prior box (frame 0, every frame
+        without fusion) or the prediction of the fused estimate by the odometry step."""
+        s = self.state
+        if s.records:
+            s.deltas.append(delta)
+            s.dts.append(rec.timestamp - s.records[-1].timestamp)
+            if delta is None:
+                s.n_bridged += 1
+        if not s.records or not self.mode.fuse:
+            off = sample_init_offset(self._key(rec), self.cfg.sample.init)
+            rec.prior = apply_offset(MapPose(torch.tensor(rec.gt)), *off).numpy().astype(np.float64)
+            return
+        assert self.smoother is not None
+        t0 = time.perf_counter()
+        prior, cov = self.smoother.predict(delta, s.dts[-1])
+        s.timing["fusion_s"] += time.perf_counter() - t0
+        rec.prior, rec.prior_cov = np.asarray(prior, np.float64), np.asarray(cov, np.float64)
+
+    def _fix(self, fr: SequenceFrame, rec: FrameRecord) -> None:
+        """The SIBCL fix from the prior (none inside a simulated outage)."""
+        if self.m.fixer is None:
+            return
+        assert self.state.t_first is not None
+        t_rel = rec.timestamp - self.state.t_first
+        if any(len(w) == 2 and w[0] <= t_rel < w[1] for w in self.cfg.outages_s):
+            rec.status = "outage"
+            return
+        key = self._key(rec)
+        self.m.fixer.refine(fr, rec, key)
+        if self.cfg.fix_outlier_fraction > 0 and rec.status == "fix":
+            self.m.fixer.inject_outlier(rec, key)
+
+    def _fuse(self, rec: FrameRecord) -> None:
+        """The estimate: the iSAM2 update with the fix, or (no fusion) the fix itself, the
+        prior where it failed."""
+        if not self.mode.fuse:
+            ok = not rec.fix_failed and rec.has_fix
+            rec.est = rec.fix.copy() if ok else rec.prior.copy()
+            rec.est_cov = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix) if ok else \
+                self.prior_cov0  # fmt: skip
+            rec.status = "used" if ok else rec.status
+            return
+        t0 = time.perf_counter()
+        decision = self._correct(rec)
+        if rec.status not in NO_FIX_STATUSES or decision.used:
+            rec.status = decision.reason
+        rec.mahalanobis2 = decision.mahalanobis2
+        rec.est, rec.est_cov = self.smoother.estimate()
+        self.state.timing["fusion_s"] += time.perf_counter() - t0
+
+    def _correct(self, rec: FrameRecord) -> FixDecision:
+        """The online smoother's update of ``rec``'s node with its fix (started at frame 0)."""
+        if self.smoother is None:
+            self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, self.prior_cov0)
+        fix = rec.fix if rec.has_fix else None
+        return self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
+                                     failed=rec.fix_failed, quality=rec.fix_quality)  # fmt: skip
+
+    def _advance(self) -> None:
+        """Count the frame done; save the progress every ``checkpoint_every_frames``."""
+        s, every = self.state, self.cfg.checkpoint_every_frames
+        s.done += 1
+        if every and s.done % every == 0 and s.done < len(self.drive.seq.indices):
+            self._save_progress()
+
+    # ------------------------------------------------------------------ after the last frame
+    def _batch_smooth(self) -> None:
+        """Batch smoothing of the whole graph (modes with ``batch``); the online estimates are
+        kept in ``self.online``."""
+        records, seq = self.state.records, self.drive.seq
+        if len(records) < 2:
+            raise DataError(
+                f"{seq.drive.path}: only {len(records)} readable frame(s) (skipped: "
+                f"{self.state.skipped}); the sequential localizer needs >= 2"
+            )
+        self.online = stack(records, "est") if self.mode.batch else None
+        if not self.mode.batch:
+            return
+        t0 = time.perf_counter()
+        d = np.stack([np.full(3, np.nan) if x is None else x for x in self.state.deltas])
+        use = np.array([r.status == "used" for r in records])
+        est, est_cov = smooth_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
+                                    np.asarray(self.state.dts), stack(records, "fix"),
+                                    stack(records, "fix_cov"), use,
+                                    initial=self.online)  # fmt: skip
+        for r, e, c in zip(records, est, est_cov, strict=True):
+            r.est, r.est_cov = e, c
+        self.state.timing["batch_s"] += time.perf_counter() - t0
+
+    def _evaluate(self) -> SmoothResult:
+        """The run's result with its summary (errors against the truth, counts, timing)."""
+        cache = self.m.cache
+        result = SmoothResult(
+            cfg=self.run_cfg, out_dir=self.out, records=self.state.records, online=self.online,
+            frame=self.drive.frame, T_cam2imu=self.drive.calib.T_cam2imu,
+            skipped=self.state.skipped, n_bridged=self.state.n_bridged,
+            timing=self.state.timing, total_s=time.perf_counter() - self.t_all,
+            checkpoint=self.checkpoint, sat_cache=self._cache_stats() if cache else None,
+            calibration=self.m.calibration,
+        )  # fmt: skip
+        result.summary = build_summary(result)
+        return result
+
+    def _write(self, result: SmoothResult) -> None:
+        """Write the outputs; the folder is marked complete (and the progress removed) last."""
+        mark_incomplete(self.out, "sibcl-fg smooth")
+        write_outputs(result)
+        self.progress_path.unlink(missing_ok=True)
+        mark_complete(self.out)
+
+    # ------------------------------------------------------------------ progress
+    def _cache_stats(self) -> dict[str, int]:
+        """Satellite window statistics, those of the interrupted part of a resumed run added."""
+        assert self.m.cache is not None
+        now, before = self.m.cache.stats(), self._cache_before
+        return {k: v + int(before.get(k, 0)) for k, v in now.items()}
+
+    def _save_progress(self) -> None:
+        t0 = time.perf_counter()
+        if self.m.cache is not None:
+            self.state.sat_cache = self._cache_stats()
+        mark_incomplete(self.out, "sibcl-fg smooth")
+        P.save_progress(self.progress_path, self.state)
+        log.debug("saved the progress (%d frames) in %.2f s", self.state.done,
+                  time.perf_counter() - t0)  # fmt: skip
+
+    def _resume(self) -> None:
+        """Go on from the saved progress: its records, then the odometry and the online
+        smoother replayed over them (KISS-ICP re-registers their scans, iSAM2 gets their
+        steps and fixes again), so that the next frame continues as if never interrupted."""
+        saved = P.load_progress(self.progress_path)
+        P.check_same_config(self.progress_path, saved.config, self.state.config)
+        # the fixer adds to this timing dict: keep it, with the saved seconds added
+        saved.config, timing = self.state.config, self.state.timing
+        for k, v in saved.timing.items():
+            timing[k] = timing.get(k, 0.0) + v
+        saved.timing = timing
+        self.state, self._cache_before = saved, dict(saved.sat_cache)
+        log.info("%s: resuming after %d of %d frames (%d records)", self.out, saved.done,
+                 len(self.drive.seq.indices), len(saved.records))  # fmt: skip
+        from tqdm import tqdm
+
+        for k, rec in enumerate(tqdm(saved.records, desc="replay", unit="frame",
+                                     disable=not self.cfg.progress)):  # fmt: skip
+            self._replay(k, rec)
+
+    def _replay(self, k: int, rec: FrameRecord) -> None:
+        """Rebuild the odometry and the online smoother's state of record ``k``."""
+        s = self.state
+        if self.kiss is not None:
+            t0 = time.perf_counter()
+            fr = self.drive.seq.load(rec.index)
+            self.odo = _Odometry(self.kiss.register(fr.points[:, :3], fr.time_frac),
+                                 rec.roll_pitch)  # fmt: skip
+            s.timing["odometry_s"] += time.perf_counter() - t0
+        if not self.mode.fuse:
+            return
+        if self.smoother is not None:
+            self.smoother.predict(s.deltas[k - 1], s.dts[k - 1])
+        self._correct(rec)
+        assert self.smoother is not None
+        est, _ = self.smoother.estimate()
+        if not np.allclose(est, rec.est, rtol=0.0, atol=1e-9, equal_nan=True):
+            log.warning("frame %s: the replayed online estimate differs from the saved one "
+                        "by %.3g m", rec.name, float(np.abs(est - rec.est)[:2].max()))  # fmt: skip
+
+
+def smooth(
+    cfg: SmoothConfig,
+    out_dir: str | Path,
+    model: Any = None,
+    checkpoint_path: str | Path | None = None,
+    resume: bool = False,
+) -> dict[str, Any]:
+    """Run the sequential localizer on ``cfg.drive`` (:class:`SequentialLocalizer`); returns
+    the summary dict (also in ``out_dir/summary.json``)."""
+    return SequentialLocalizer(cfg, model, checkpoint_path).run(out_dir, resume=resume)
+
+
+__all__ = ["STAGES", "SequentialLocalizer", "planar_truth", "prior_box_covariance", "smooth"]
