@@ -232,6 +232,11 @@ def synth(
         None, "--test-town", help="Style of a second town (seed + 1000) for test2_files.txt."
     ),
     out: Path = typer.Option(Path("outputs/synth"), help="Output folder (new or empty)."),
+    misregister: str = typer.Option(
+        None,
+        help="Shift the main town's imagery in a rectangle of its local frame against the "
+        "world: 'east0,north0,east1,north1,shift_east,shift_north' (m), e.g. '-20,-20,40,60,2,0'.",
+    ),
     force: bool = typer.Option(
         False, "--force", help="Write into a non-empty OUT (its files are overwritten)."
     ),
@@ -266,6 +271,19 @@ def synth(
     ):  # fmt: skip
         if not ok:
             raise typer.BadParameter(f"must be {want}, got {value}", param_hint=hint)
+    options = None
+    if misregister is not None:
+        from dataclasses import astuple
+
+        from sibcl_fg.synth.export import ExportOptions
+        from sibcl_fg.synth.misregister import Misregistration
+
+        try:
+            parts = [float(x) for x in misregister.split(",")]
+            m = Misregistration.parse(parts)
+        except ValueError as err:
+            raise typer.BadParameter(str(err), param_hint="--misregister") from None
+        options = ExportOptions(misregister=astuple(m))
     if out.exists() and not out.is_dir():
         raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
     if out.is_dir() and any(out.iterdir()):
@@ -290,6 +308,7 @@ def synth(
         size_m=size,
         test_style=test_town,
         margin_m=margin,
+        options=options,
         progress=bar.update,
         on_total=on_total,
     )

@@ -45,6 +45,9 @@ class ExportOptions:
     sun_elevation_deg: tuple[float, float] = (25.0, 60.0)  # per-drive sun elevation range
     sun_azimuth_deg: tuple[float, float] = (100.0, 260.0)  # compass range (49 N: daytime sun)
     write_tiles: bool = True
+    # the main town's imagery of one region shifted against the world (misregister.py):
+    # (east0, north0, east1, north1, shift_east, shift_north) m in its local frame; None: none
+    misregister: tuple[float, float, float, float, float, float] | None = None
 
 
 def _subset_cars(cars: Cars, keep: np.ndarray) -> Cars:
@@ -262,12 +265,20 @@ def export_town(
     lidar_cfg = opts.lidar if opts.lidar is not None else LidarConfig()
     alt0 = truth_alt0([sat]) if truth_alt0_m is None else float(truth_alt0_m)
     caster = caster if caster is not None else SceneCaster(town)
+    if opts.misregister is not None and role == "main":
+        from sibcl_fg.synth.misregister import Misregistration, misregister
+
+        sat = misregister(sat, frame, Misregistration.parse(opts.misregister))
     write_kitti_calib(calib, out_root / "raw_data" / date)
     tiles = write_tiles(out_root, sat, alt0) if opts.write_tiles else []
     writer = _TownWriter(out_root, town, frame, calib, sat, date, opts, lidar_cfg, caster,
                          progress)  # fmt: skip
     records = [writer.write_drive(d, first_drive_number + k) for k, d in enumerate(drives)]
     h, w = sat.shape
+    mosaic = {"px0": sat.px0, "py0": sat.py0, "width": w, "height": h, "zoom": sat.zoom,
+              "scale": sat.scale}  # fmt: skip
+    if opts.misregister is not None and role == "main":
+        mosaic["misregister_m"] = [float(v) for v in opts.misregister]
     return TownExport(
         role=role,
         date=date,
@@ -275,14 +286,7 @@ def export_town(
         seed=writer.seed,
         frame=frame,
         town_config=config_dict(town.config),
-        mosaic={
-            "px0": sat.px0,
-            "py0": sat.py0,
-            "width": w,
-            "height": h,
-            "zoom": sat.zoom,
-            "scale": sat.scale,
-        },  # fmt: skip
+        mosaic=mosaic,
         tiles=tiles,
         truth_alt0_m=alt0,
         drives=records,
