@@ -83,7 +83,7 @@ class FallbackConfig:
     """Never worse than odometry: the batch result drops every fix of a drive when too few of
     them agree with the smoothed trajectory, and says so."""
 
-    enabled: bool = False
+    enabled: bool = True
     min_inliers: int = 3  # fixes agreeing with the result
     min_inlier_fraction: float = 0.2  # of the fixes given to the batch
     inlier_chi2: float = 16.27  # Mahalanobis^2 of fix - smoothed pose under the fix covariance

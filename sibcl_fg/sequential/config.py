@@ -62,6 +62,12 @@ class SmoothConfig:
     # JSON with the fitted "cov_scale" of the fixes (sibcl-fg calibrate); "auto": the
     # checkpoint's <name>_calib.json when it exists; "": none. Multiplies fusion.fix.cov_scale.
     calibration: str = "auto"
+    # frames whose points make one fix: the newest and the fix_frames - 1 before it, each
+    # frame's points with the ground features of its own image, moved into the newest frame
+    # by the KISS-ICP steps (1: single-frame fixes; more needs a mode with odometry)
+    fix_frames: int = 1
+    # the search's other strong modes go to the fusion as alternative fixes (hypotheses)
+    fix_alternatives: bool = True
     # frames between two saves of the progress (OUT/progress.npz) that --resume continues
     # from after a killed run (0: never saved)
     checkpoint_every_frames: int = 200
@@ -78,6 +84,12 @@ class SmoothConfig:
         check_range("step", self.step, ge=1)
         check_range("fix_outlier_fraction", self.fix_outlier_fraction, ge=0, le=1)
         check_range("checkpoint_every_frames", self.checkpoint_every_frames, ge=0)
+        check_range("fix_frames", self.fix_frames, ge=1, le=50)
+        if self.fix_frames > 1 and not MODES[self.mode].odometry:
+            raise ConfigError(
+                f"fix_frames: {self.fix_frames} frames need the odometry between them; mode "
+                f"{self.mode!r} has none (use 1)"
+            )
         check_nested_range(self.model, "solver.iterations", "model", ge=1)
         if self.sat_window_px < self.sample.sat_size_px + self.sat_window_step_px - 1:
             raise ConfigError(

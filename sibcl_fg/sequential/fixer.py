@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ from sibcl_fg.data.build import RawFrame, build_sample
 from sibcl_fg.data.sample import collate_samples
 from sibcl_fg.data.sampling import frame_rng
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError
+from sibcl_fg.fusion.se2 import compose, inverse
 from sibcl_fg.geometry.geodesy import LocalFrame
 
 from .config import SmoothConfig
@@ -34,6 +36,10 @@ SEARCH_MIN_WINDOW_M = 3.0
 
 OUTLIER_STREAM = 7
 """Random stream of :func:`~sibcl_fg.data.sampling.frame_rng` for the simulated outliers."""
+
+ALTERNATIVE_SIGMA_M = 0.5
+ALTERNATIVE_SIGMA_YAW_DEG = 1.5
+"""Added to the fix's covariance for an alternative: a search lattice node, not refined."""
 
 
 def load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
@@ -98,11 +104,15 @@ class SatelliteFixer:
     ) -> None:
         self.cfg, self.model, self.cache = cfg, model, cache
         self.calib, self.frame, self.device, self.timing = calib, frame, device, timing
+        # the point sets of the last fix_frames - 1 frames, each with its pose (dx_m, dy_m,
+        # dyaw_rad) in the levelled frame of the newest frame: a multi-frame fix joins them
+        self._history: deque[tuple[Any, np.ndarray]] = deque()
 
-    def refine(self, fr: Any, rec: FrameRecord, key: str) -> None:
+    def refine(self, fr: Any, rec: FrameRecord, key: str, step: np.ndarray | None = None) -> None:
         """One SIBCL refinement of frame ``fr`` from ``rec.prior``; fills ``rec.fix``,
-        ``fix_cov``, ``fix_failed``, ``fix_quality`` and ``status`` (``fix``, ``failed`` or
-        ``no_coverage``)."""
+        ``fix_cov``, ``fix_failed``, ``fix_quality``, the alternatives and ``status``
+        (``fix``, ``failed`` or ``no_coverage``). ``step``: the odometry step from the previous
+        frame (None: unknown, the earlier frames' points are dropped)."""
         t0 = time.perf_counter()
         lat_p, lon_p, _ = self.frame.to_latlon(np.array([rec.prior[0], rec.prior[1]]))
         g0 = self.cache.gafe_ms
@@ -117,7 +127,8 @@ class SatelliteFixer:
         self.timing["gafe_s"] += gafe_window_s
         batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
         self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
-        pred = self.model.predict(batch, levels, search_window(self.model, rec, crop))
+        points = self._points(batch, step)
+        pred = self.model.predict(batch, levels, search_window(self.model, rec, crop), points)
         self.timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3
         self.timing["lm_s"] += pred["timing"]["lm_ms"] / 1e3
         self._read_prediction(pred, crop, rec)
@@ -136,6 +147,51 @@ class SatelliteFixer:
         sample = build_sample(raw, self.cfg.sample, init_latlon_yaw=prior_latlon_yaw)
         return collate_samples([sample]).to(self.device)
 
+    def _points(self, batch: Any, step: np.ndarray | None) -> Any:
+        """The multi-frame point set of this frame and the ones before it (None with
+        ``fix_frames`` 1: the model uses the frame's own)."""
+        k = int(self.cfg.fix_frames)
+        if k <= 1:
+            return None
+        from sibcl_fg.models import PointSet
+
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            own = self.model.point_set(batch)
+        self.timing["gafe_s"] += time.perf_counter() - t0
+        if step is None or not np.all(np.isfinite(step)):
+            self._history.clear()
+        else:  # pose of frame j in this frame = step^-1 * (its pose in the previous frame)
+            back = inverse(np.asarray(step, np.float64))
+            self._history = deque((ps, compose(back, T)) for ps, T in self._history)
+        dtype = own.points_level.dtype
+        sets = [own] + [ps.moved(torch.tensor(T[None], dtype=dtype, device=self.device))
+                        for ps, T in self._history]  # fmt: skip
+        self._history.appendleft((own, np.zeros(3)))
+        while len(self._history) > k - 1:
+            self._history.pop()
+        return PointSet.cat(sets)
+
+    def _read_alternatives(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
+        """The search's other modes in the local frame, with the fix's covariance widened by
+        a lattice node's uncertainty."""
+        search = pred.get("search")
+        if not self.cfg.fix_alternatives or search is None:
+            return
+        poses = search.poses[0, 1:].detach().cpu().double().numpy()
+        ok = torch.isfinite(search.peak_logits[0, 1:]).cpu().numpy()
+        alts = [_to_local(self.frame, crop, a) for a, good in zip(poses, ok, strict=True)
+                if good and np.all(np.isfinite(a))]  # fmt: skip
+        if not alts:
+            return
+        widen = np.diag([ALTERNATIVE_SIGMA_M**2, ALTERNATIVE_SIGMA_M**2,
+                         math.radians(ALTERNATIVE_SIGMA_YAW_DEG) ** 2])  # fmt: skip
+        rec.alternatives = np.stack(alts)
+        rec.alternatives[:, 2] = (
+            np.remainder(rec.alternatives[:, 2] + math.pi, 2 * math.pi) - math.pi
+        )
+        rec.alternatives_cov = np.broadcast_to(rec.fix_cov + widen, (len(alts), 3, 3)).copy()
+
     def _read_prediction(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
         """The model's output -> the record's fix in the drive's local frame, or ``failed``."""
         pose_crop = pred["pose"][0].detach().cpu().double().numpy()
@@ -150,6 +206,7 @@ class SatelliteFixer:
         fix[2] = math.remainder(fix[2], 2 * math.pi)
         rec.fix, rec.fix_cov = fix, cov
         rec.status = "fix"
+        self._read_alternatives(pred, crop, rec)
 
     def inject_outlier(self, rec: FrameRecord, key: str) -> None:
         """Replace the fix by a gross outlier with probability ``fix_outlier_fraction`` (the

@@ -41,7 +41,7 @@ from sibcl_fg.data.kitti import KittiSequence, SequenceFrame
 from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_offset
 from sibcl_fg.data.satmap import XyzTileMap
 from sibcl_fg.errors import ConfigError, DataError
-from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, smooth_batch
+from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
@@ -77,6 +77,41 @@ def prior_box_covariance(init: InitPoseConfig) -> np.ndarray:
     s_xy = max(init.lateral_m, init.longitudinal_m) / math.sqrt(3.0)
     s_yaw = math.radians(init.yaw_deg) / math.sqrt(3.0)
     return np.diag([s_xy**2, s_xy**2, s_yaw**2])
+
+
+def candidates(records: list[FrameRecord]) -> tuple[np.ndarray, np.ndarray, Any]:
+    """Each frame's fix candidates for the batch, the one the online pass used first:
+    (N, 3) fixes, (N, 3, 3) covariances and the alternatives ((N, K, 3), (N, K, 3, 3),
+    NaN-padded; None when no frame has any)."""
+    n = len(records)
+    k = max(len(r.alternatives) for r in records)
+    fix, cov = stack(records, "fix").copy(), stack(records, "fix_cov").copy()
+    if k == 0:
+        return fix, cov, None
+    alt = np.full((n, k, 3), np.nan)
+    alt_cov = np.broadcast_to(np.eye(3), (n, k, 3, 3)).copy()
+    for i, r in enumerate(records):
+        m = len(r.alternatives)
+        alt[i, :m], alt_cov[i, :m] = r.alternatives, r.alternatives_cov
+        h = r.hypothesis
+        if 0 < h <= m:  # the online choice first: the batch starts from it
+            fix[i], alt[i, h - 1] = alt[i, h - 1].copy(), fix[i].copy()
+            cov[i], alt_cov[i, h - 1] = alt_cov[i, h - 1].copy(), cov[i].copy()
+    return fix, cov, (alt, alt_cov)
+
+
+def batch_report(res: Any) -> dict[str, Any]:
+    """What the batch smoother did with the fixes (``summary.json["batch"]``)."""
+    out: dict[str, Any] = {
+        "fallback_to_odometry": bool(res.fallback),
+        "n_fixes": res.n_fixes,
+        "n_inliers": int(res.inlier.sum()),
+        "alternatives_used": int((res.hypothesis > 0).sum()),
+        "reassignment_rounds": int(res.rounds),
+    }
+    if res.map_offset is not None:
+        out["map_offset_max_m"] = float(np.hypot(*res.map_offset.T).max())
+    return out
 
 
 @dataclass
@@ -285,7 +320,8 @@ class SequentialLocalizer:
             rec.status = "outage"
             return
         key = self._key(rec)
-        self.m.fixer.refine(fr, rec, key)
+        step = self.state.deltas[-1] if self.state.records else None
+        self.m.fixer.refine(fr, rec, key, step)
         if self.cfg.fix_outlier_fraction > 0 and rec.status == "fix":
             self.m.fixer.inject_outlier(rec, key)
 
@@ -312,8 +348,12 @@ class SequentialLocalizer:
         if self.smoother is None:
             self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, self.prior_cov0)
         fix = rec.fix if rec.has_fix else None
-        return self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
-                                     failed=rec.fix_failed, quality=rec.fix_quality)  # fmt: skip
+        alternatives = (rec.alternatives, rec.alternatives_cov) if len(rec.alternatives) else None
+        decision = self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
+                                         failed=rec.fix_failed, quality=rec.fix_quality,
+                                         alternatives=alternatives)  # fmt: skip
+        rec.hypothesis = decision.hypothesis if decision.used else 0
+        return decision
 
     def _advance(self) -> None:
         """Count the frame done; save the progress every ``checkpoint_every_frames``."""
@@ -333,17 +373,21 @@ class SequentialLocalizer:
                 f"{self.state.skipped}); the sequential localizer needs >= 2"
             )
         self.online = stack(records, "est") if self.mode.batch else None
+        self.batch: dict[str, Any] | None = None
         if not self.mode.batch:
             return
         t0 = time.perf_counter()
         d = np.stack([np.full(3, np.nan) if x is None else x for x in self.state.deltas])
         use = np.array([r.status == "used" for r in records])
-        est, est_cov = smooth_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
-                                    np.asarray(self.state.dts), stack(records, "fix"),
-                                    stack(records, "fix_cov"), use,
-                                    initial=self.online)  # fmt: skip
-        for r, e, c in zip(records, est, est_cov, strict=True):
+        fix, fix_cov, alternatives = candidates(records)
+        res = solve_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
+                          np.asarray(self.state.dts), fix, fix_cov, use, initial=self.online,
+                          alternatives=alternatives)  # fmt: skip
+        for r, e, c in zip(records, res.poses, res.covs, strict=True):
             r.est, r.est_cov = e, c
+        self.batch = batch_report(res)
+        if res.fallback:
+            log.warning("too few fixes agree with the smoothed drive: it is the odometry alone")
         self.state.timing["batch_s"] += time.perf_counter() - t0
 
     def _evaluate(self) -> SmoothResult:
@@ -355,7 +399,7 @@ class SequentialLocalizer:
             skipped=self.state.skipped, n_bridged=self.state.n_bridged,
             timing=self.state.timing, total_s=time.perf_counter() - self.t_all,
             checkpoint=self.checkpoint, sat_cache=self._cache_stats() if cache else None,
-            calibration=self.m.calibration,
+            calibration=self.m.calibration, batch=self.batch,
         )  # fmt: skip
         result.summary = build_summary(result)
         return result

@@ -56,6 +56,10 @@ def plain_config(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(to_dict(cfg)))
 
 
+_RAGGED = ("alternatives", "alternatives_cov")
+"""Record fields with a per-frame length (saved padded with NaN rows)."""
+
+
 def _pack_records(records: list[FrameRecord]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for f in fields(FrameRecord):
@@ -63,6 +67,10 @@ def _pack_records(records: list[FrameRecord]) -> dict[str, np.ndarray]:
         if f.name == "prior_cov":
             out["prior_cov_given"] = np.array([v is not None for v in values], bool)
             values = [np.full((3, 3), np.nan) if v is None else v for v in values]
+        if f.name in _RAGGED:  # a different number of alternatives per frame: NaN-padded
+            k = max([len(v) for v in values] + [0])
+            values = [np.concatenate([v, np.full((k - len(v), *v.shape[1:]), np.nan)])
+                      for v in values]  # fmt: skip
         out[f"record.{f.name}"] = np.array(values)
     return out
 
@@ -76,6 +84,8 @@ def _unpack_records(z: Any) -> list[FrameRecord]:
             value = z[f"record.{f.name}"][k]
             convert = _CONVERT.get(str(f.type))
             kw[f.name] = convert(value) if convert else np.array(value, np.float64)
+            if f.name in _RAGGED:
+                kw[f.name] = kw[f.name][np.isfinite(kw[f.name]).reshape(len(value), -1).all(-1)]
         if not z["prior_cov_given"][k]:
             kw["prior_cov"] = None
         records.append(FrameRecord(**kw))

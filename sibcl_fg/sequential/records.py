@@ -59,6 +59,10 @@ class FrameRecord:
     est: np.ndarray = field(default_factory=_nan3)
     est_cov: np.ndarray = field(default_factory=_nan33)
     outlier: bool = False  # the fix was replaced by a simulated outlier
+    # the search's other modes: poses (K, 3) and world covariances (K, 3, 3) in the local frame
+    alternatives: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    alternatives_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    hypothesis: int = 0  # the candidate the online fusion used (0: the fix)
 
     @property
     def has_fix(self) -> bool:

@@ -33,6 +33,7 @@ class SmoothResult:
     checkpoint: Path | None  # the model's checkpoint
     sat_cache: dict[str, int] | None  # satellite window statistics (modes with fixes)
     calibration: dict[str, Any] | None  # the fix calibration applied
+    batch: dict[str, Any] | None = None  # what the batch smoother did (localizer.batch_report)
     summary: dict[str, Any] = field(default_factory=dict)  # summary.json (build_summary)
 
 
@@ -100,6 +101,8 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
         summary["sat_cache"] = dict(r.sat_cache)
     if r.calibration is not None:
         summary["calibration"] = r.calibration
+    if r.batch is not None:
+        summary["batch"] = dict(r.batch)
     return summary
 
 
