@@ -2448,11 +2448,7 @@ SWEEP_HUGE_BAD = {
     "sat_size_px",
     "crop_jitter_m",
     "val_crop_jitter_m",
-    "init.lateral_m",
-    "init.longitudinal_m",
     "init.yaw_deg",
-    "init-lateral",
-    "init-longitudinal",
     "init-yaw",
     "model.strides",
     "model.channels",
@@ -2486,10 +2482,11 @@ SWEEP_HUGE_BAD = {
     "min_depth_m",
     "kiss.min_range_m",
     "model.beta_low",
+    "fix_frames",
 }
 """Keys where 1e12 must be refused: memory or time blow up, or it is out of the key's domain
-(a probability, a zoom level, a prior box beyond the satellite crop), or it must stay below
-another key (``min_depth_m < max_depth_m``)."""
+(a probability, a zoom level, a yaw half-width over 180 deg), or it must stay below another
+key (``min_depth_m < max_depth_m``)."""
 
 
 def sweep_allowed(command: str, key: str, kind: str) -> bool:
