@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from sibcl_fg.pipeline import load_model, load_smooth_config, smooth
+from sibcl_fg.sequential import load_model, load_smooth_config, smooth
 
 
 def first_drive(root: Path) -> str:

@@ -90,7 +90,7 @@ class DemoConfig:
         for key in ("mode", "root", "drive"):
             if key in self.smooth:
                 raise ConfigError(f"smooth.{key}: set by the demo (use data / drive instead)")
-        from sibcl_fg.pipeline import SmoothConfig
+        from sibcl_fg.sequential import SmoothConfig
 
         from_dict(SmoothConfig, self.smooth, prefix="smooth")  # its range checks, before any work
 
@@ -292,7 +292,7 @@ def smooth_config(
     """The SmoothConfig of one demo run (``cfg.smooth`` plus the demo's drive, mode, frames).
     ``root`` is made absolute so that ``sibcl-fg plot`` finds the satellite tiles from any
     working folder."""
-    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.sequential import load_smooth_config
 
     fixed = {
         "root": str(Path(root).resolve()), "drive": drive, "mode": mode, "start": cfg.start,
@@ -305,8 +305,8 @@ def smooth_config(
 def load_model(cfg: DemoConfig) -> tuple[Any, Path]:
     """The SIBCL model of ``cfg.checkpoint`` (default: the bundled one) with the overrides
     ``cfg.smooth["model"]``, in eval mode on ``cfg.device``; and the checkpoint path."""
-    from sibcl_fg.pipeline import load_model as load_smooth_model
-    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.sequential import load_model as load_smooth_model
+    from sibcl_fg.sequential import load_smooth_config
 
     fields = {"checkpoint": cfg.checkpoint, "device": cfg.device,
               "model": dict(cfg.smooth.get("model") or {})}  # fmt: skip
@@ -352,6 +352,77 @@ def write_frame_data(
     return out
 
 
+def _run_modes(
+    cfg: DemoConfig, root: Path, drive: str, model: Any, ckpt_path: Path | None, run_dir: Path,
+    wall: dict[str, float],
+) -> dict[str, tuple[Any, dict[str, Any]]]:  # fmt: skip
+    """``smooth`` in each of :data:`~sibcl_fg.eval.runs.DEMO_MODES` into ``run_dir/<mode>``:
+    ``{mode: (its SmoothConfig, its summary)}``; the wall time of each in ``wall``."""
+    from sibcl_fg.eval.runs import DEMO_MODES
+    from sibcl_fg.sequential import smooth
+
+    done = {}
+    for mode in DEMO_MODES:
+        t0 = time.perf_counter()
+        scfg = smooth_config(cfg, root, drive, mode, ckpt_path)
+        summary = smooth(scfg, run_dir / mode, model=None if mode == "odometry" else model,
+                         checkpoint_path=ckpt_path)  # fmt: skip
+        done[mode] = (scfg, summary)
+        wall[f"{mode}_s"] = time.perf_counter() - t0
+    return done
+
+
+def _notes(
+    drive: str, root: Path, single: dict[str, Any], ckpt_path: Path | None,
+    data_info: dict[str, Any], wall: dict[str, float],
+) -> str:  # fmt: skip
+    """The report's line on the data, the model and the wall times."""
+    from sibcl_fg.eval.runs import DEMO_MODES
+
+    n = int(single["n_frames"])
+    length = (single.get("metrics") or {}).get("length_m") or 0.0
+    ckpt_text = str(ckpt_path) if ckpt_path is not None else "a model passed in (not a file)"
+    data_text = {"generated": f"generated in {data_info['generate_s']:.0f} s",
+                 "reused": "reused", "given": "given"}[data_info["world"]]  # fmt: skip
+    return (
+        f"Drive {drive} of {root} ({data_text}): {n} frames, {length:.0f} m. Model: {ckpt_text}. "
+        f"Wall time: data {wall['data_s']:.0f} s, "
+        + ", ".join(f"{m} {wall[f'{m}_s']:.0f} s" for m in DEMO_MODES)
+        + "."
+    )
+
+
+def _write_summary(run_dir: Path, summary: dict[str, Any]) -> None:
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+
+
+def _demo_summary(
+    run_dir: Path, root: Path, drive: str, data_info: dict[str, Any], ckpt_path: Path | None,
+    single: dict[str, Any], names: list[str], wall: dict[str, float],
+) -> dict[str, Any]:  # fmt: skip
+    """The demo's ``summary.json`` from its saved runs (the table, Table I, wall times)."""
+    from sibcl_fg.eval import runs as R
+
+    runs = R.load_demo_runs(run_dir)
+    rows = R.demo_rows(runs)
+    return {
+        "kind": R.DEMO_KIND,
+        "drive": drive,
+        "root": str(root),
+        "data": data_info,
+        "n_frames": int(single["n_frames"]),
+        "length_m": (single.get("metrics") or {}).get("length_m") or 0.0,
+        "checkpoint": str(ckpt_path) if ckpt_path is not None else None,
+        "runs": {m: m for m in R.DEMO_MODES},
+        "caption": R.demo_caption(runs),
+        "notes": _notes(drive, root, single, ckpt_path, data_info, wall),
+        "table": {"columns": list(R.TABLE_KEYS), "labels": list(R.TABLE_LABELS), "rows": rows},
+        "table_i": R.table_i(runs["single"]),
+        "frame_figures": names,
+        "wall_s": wall,
+    }
+
+
 def run_demo(
     cfg: DemoConfig, out: str | Path = "outputs/demo", model: Any = None
 ) -> dict[str, Any]:
@@ -362,7 +433,6 @@ def run_demo(
     ``cfg.checkpoint`` or the bundled model)."""
     from sibcl_fg.eval import runs as R
     from sibcl_fg.io import timestamped_dir, update_latest
-    from sibcl_fg.pipeline import smooth
 
     t_all = time.perf_counter()
     out = Path(out)
@@ -380,57 +450,18 @@ def run_demo(
     run_dir = timestamped_dir(out)  # only now: a run that cannot start leaves no folder
     save_config(cfg, run_dir)
     log.info("demo run folder %s", run_dir)
-
-    summaries: dict[str, dict[str, Any]] = {}
-    configs: dict[str, Any] = {}
-    for mode in R.DEMO_MODES:
-        t0 = time.perf_counter()
-        scfg = smooth_config(cfg, root, drive, mode, ckpt_path)
-        configs[mode] = scfg
-        summaries[mode] = smooth(scfg, run_dir / mode, model=None if mode == "odometry" else model,
-                                 checkpoint_path=ckpt_path)  # fmt: skip
-        wall[f"{mode}_s"] = time.perf_counter() - t0
-
-    runs = R.load_demo_runs(run_dir)
-    rows = R.demo_rows(runs)
-    caption = R.demo_caption(runs)
-    tab1 = R.table_i(runs["single"])
+    done = _run_modes(cfg, root, drive, model, ckpt_path, run_dir, wall)
 
     t0 = time.perf_counter()
-    names = pick_frames([str(n) for n in runs["single"].frames["frame"]], cfg.frame_figures)
-    write_frame_data(model, configs["single"], root, drive, names, run_dir, cfg.progress)
+    names = pick_frames([str(n) for n in R.load_run(run_dir / "single").frames["frame"]],
+                        cfg.frame_figures)  # fmt: skip
+    write_frame_data(model, done["single"][0], root, drive, names, run_dir, cfg.progress)
     wall["frame_figures_s"] = time.perf_counter() - t0
 
-    s_single = summaries["single"]
-    n = int(s_single["n_frames"])
-    length = (s_single.get("metrics") or {}).get("length_m") or 0.0
-    ckpt_text = str(ckpt_path) if ckpt_path is not None else "a model passed in (not a file)"
-    data_text = {"generated": f"generated in {data_info['generate_s']:.0f} s",
-                 "reused": "reused", "given": "given"}[data_info["world"]]  # fmt: skip
-    notes = (
-        f"Drive {drive} of {root} ({data_text}): {n} frames, {length:.0f} m. Model: {ckpt_text}. "
-        f"Wall time: data {wall['data_s']:.0f} s, "
-        + ", ".join(f"{m} {wall[f'{m}_s']:.0f} s" for m in R.DEMO_MODES)
-        + "."
-    )
-    summary: dict[str, Any] = {
-        "kind": R.DEMO_KIND,
-        "drive": drive,
-        "root": str(root),
-        "data": data_info,
-        "n_frames": n,
-        "length_m": length,
-        "checkpoint": str(ckpt_path) if ckpt_path is not None else None,
-        "runs": {m: m for m in R.DEMO_MODES},
-        "caption": caption,
-        "notes": notes,
-        "table": {"columns": list(R.TABLE_KEYS), "labels": list(R.TABLE_LABELS), "rows": rows},
-        "table_i": tab1,
-        "frame_figures": names,
-        "wall_s": wall,
-    }
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
-    atomic_write_text(run_dir / "table.csv", R.table_csv(rows))
+    summary = _demo_summary(run_dir, root, drive, data_info, ckpt_path, done["single"][1], names,
+                            wall)  # fmt: skip
+    _write_summary(run_dir, summary)
+    atomic_write_text(run_dir / "table.csv", R.table_csv(summary["table"]["rows"]))
 
     t0 = time.perf_counter()
     res = R.redraw(run_dir, dpi=cfg.plot_dpi)
@@ -439,7 +470,7 @@ def run_demo(
     plots = [str(p) for p in (*res["plots"], *res["frame_plots"])]
     summary["plots"] = [str(Path(p).relative_to(run_dir)) for p in plots]
     summary["wall_s"] = wall
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2, default=float) + "\n")
+    _write_summary(run_dir, summary)
     update_latest(out, run_dir)
     log.info("demo done in %.0f s: %s", wall["total_s"], res["report"])
     return {**summary, "run_dir": str(run_dir), "report": str(res["report"]), "title": res["title"]}

@@ -17,7 +17,7 @@ PACKAGE = "sibcl_fg"
 PACKAGE_DIR = Path(__file__).resolve().parents[1] / PACKAGE
 
 TOP = 5
-"""The floor of the package's commands (cli, evaluate, train, demo, ... any module not in FLOORS)."""
+"""The floor of the package's commands (cli, evaluate, train, demo, any module not in FLOORS)."""
 
 FLOORS = {
     "sibcl_fg.errors": 0,
@@ -45,10 +45,7 @@ THIRD_PARTY_OWNERS = {"gtsam": "sibcl_fg.fusion", "kiss_icp": "sibcl_fg.odometry
 # Upward imports that exist today, as (file relative to the repository, imported module). The
 # refactoring empties this set: remove an entry together with the import (a stale entry fails
 # ``test_known_upward_imports_still_exist``); never add one.
-KNOWN_UPWARD = {
-    # eval (3) -> pipeline (5): reading a smooth run uses read_frames_csv.
-    ("sibcl_fg/eval/runs.py", "sibcl_fg.pipeline"),
-}
+KNOWN_UPWARD: set[tuple[str, str]] = set()
 
 
 # ------------------------------------------------------------------------------ the scanner

@@ -16,7 +16,7 @@ import torch
 from sibcl_fg.config import ConfigError
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.models import ModelConfig, SIBCLModel
-from sibcl_fg.pipeline import (
+from sibcl_fg.sequential import (
     FRAMES_COLUMNS,
     TRAJECTORY_COLUMNS,
     SatFeatureCache,
@@ -167,7 +167,7 @@ def test_sat_cache_crops_on_the_stride_and_reuses_windows(synth_root: Path) -> N
 
 
 def test_calibrate_fixes_recovers_a_known_scale(tmp_path: Path) -> None:
-    from sibcl_fg.pipeline import _csv_text
+    from sibcl_fg.sequential.records import write_table
 
     rng = np.random.default_rng(0)
     n = 400
@@ -182,7 +182,7 @@ def test_calibrate_fixes_recovers_a_known_scale(tmp_path: Path) -> None:
             "fix_cov_ee": C[0, 0], "fix_cov_en": 0.0, "fix_cov_ey": 0.0,
             "fix_cov_nn": C[1, 1], "fix_cov_ny": 0.0, "fix_cov_yy": C[2, 2],
         })  # fmt: skip
-    (tmp_path / "frames.csv").write_text(_csv_text(FRAMES_COLUMNS, rows))
+    write_table(tmp_path / "frames.csv", FRAMES_COLUMNS, rows)
     res = calibrate_fixes([tmp_path])
     assert 3.2 < res["cov_scale"] < 4.8
     assert res["n_fixes"] == n
@@ -211,19 +211,21 @@ def test_drift_reads_the_trajectories_smooth_writes(synth_root: Path, tmp_path: 
 
 
 def test_fix_calibration_next_to_the_checkpoint(synth_root: Path, tmp_path: Path) -> None:
-    from sibcl_fg.pipeline import _apply_calibration, calibration_path
+    from sibcl_fg.fusion.calibration import apply_calibration, calibration_path
 
     ckpt = tmp_path / "model.pt"
     assert calibration_path(ckpt) == tmp_path / "model_calib.json"
     cfg = _cfg(synth_root, "online", "fusion.fix.cov_scale=2")
-    assert _apply_calibration(cfg, ckpt) is None  # no file: the config's scale stays
-    assert cfg.fusion.fix.cov_scale == 2
+    fusion, info = apply_calibration(cfg.fusion, cfg.calibration, ckpt)
+    assert info is None  # no file: the config's scale stays
+    assert fusion.fix.cov_scale == 2
     (tmp_path / "model_calib.json").write_text(json.dumps({"cov_scale": 7.5}))
-    info = _apply_calibration(cfg, ckpt)
-    assert info["cov_scale"] == 7.5 and cfg.fusion.fix.cov_scale == 15.0
+    fusion, info = apply_calibration(cfg.fusion, cfg.calibration, ckpt)
+    assert info["cov_scale"] == 7.5 and fusion.fix.cov_scale == 15.0
     (tmp_path / "bad.json").write_text("{}")
+    bad = _cfg(synth_root, "online", f"calibration={tmp_path / 'bad.json'}")
     with pytest.raises(ConfigError, match="bad.json"):
-        _apply_calibration(_cfg(synth_root, "online", f"calibration={tmp_path / 'bad.json'}"), None)
+        apply_calibration(bad.fusion, bad.calibration, None)
 
 
 def test_simulated_outliers_move_the_fixes(synth_root: Path, tmp_path: Path) -> None:

@@ -86,7 +86,7 @@ class Run:
 
     path: Path
     summary: dict[str, Any]
-    frames: dict[str, np.ndarray]  # frames.csv columns (pipeline.read_frames_csv)
+    frames: dict[str, np.ndarray]  # frames.csv columns (eval.frames_csv.read_frames_csv)
     config: dict[str, Any]  # config.yaml ({} when missing)
 
     @property
@@ -99,9 +99,11 @@ def load_run(run_dir: str | Path) -> Run:
     import yaml
 
     from sibcl_fg.data.oxts import DataError
-    from sibcl_fg.pipeline import read_frames_csv
+    from sibcl_fg.eval.frames_csv import read_frames_csv
+    from sibcl_fg.io import refuse_incomplete
 
     d = Path(run_dir)
+    refuse_incomplete(d)
     try:
         summary = json.loads((d / "summary.json").read_text())
     except (OSError, ValueError) as err:

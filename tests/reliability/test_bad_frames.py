@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 
 from sibcl_fg.models import ModelConfig, SIBCLModel
-from sibcl_fg.pipeline import load_smooth_config, read_frames_csv, smooth
+from sibcl_fg.sequential import load_smooth_config, read_frames_csv, smooth
 from sibcl_fg.solver.lm import SolverConfig
 
 SMALL = ["sample.image_size=[208,64]", "sample.n_points=300", "sample.sat_size_px=128",

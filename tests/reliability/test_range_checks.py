@@ -37,7 +37,7 @@ def _cli(*args: str) -> tuple[int, str]:
     ],
 )
 def test_smooth_config_range_checks(override: str, message: str) -> None:
-    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.sequential import load_smooth_config
 
     with pytest.raises(ConfigError) as err:
         load_smooth_config(None, [override])
@@ -45,7 +45,7 @@ def test_smooth_config_range_checks(override: str, message: str) -> None:
 
 
 def test_smooth_config_accepts_values_in_range(tmp_path: Path) -> None:
-    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.sequential import load_smooth_config
 
     cfg = load_smooth_config(None, ["stop=10", "start=3", "step=2", "fix_outlier_fraction=1",
                                     "kiss.max_range_m=50", "fusion.fix.cov_scale=0.5",
@@ -55,7 +55,7 @@ def test_smooth_config_accepts_values_in_range(tmp_path: Path) -> None:
 
 
 def test_smooth_config_file_names_file_and_key(tmp_path: Path) -> None:
-    from sibcl_fg.pipeline import load_smooth_config
+    from sibcl_fg.sequential import load_smooth_config
 
     path = tmp_path / "smooth.yaml"
     path.write_text("kiss:\n  max_range_m: -5\n")

@@ -194,16 +194,16 @@ def test_a_window_larger_than_the_crop_is_a_clear_error() -> None:
 def test_smooth_sizes_the_window_from_the_prior_covariance() -> None:
     from types import SimpleNamespace
 
-    from sibcl_fg.pipeline import SEARCH_MIN_WINDOW_M, _search_window
+    from sibcl_fg.sequential.fixer import SEARCH_MIN_WINDOW_M, search_window
 
     model = SimpleNamespace(cfg=SimpleNamespace(mode="search"))
     crop = SimpleNamespace(gamma=0.2, size=512)  # +-51.2 m
     st = SimpleNamespace(prior_cov=np.diag([4.0, 1.0, 0.01]))  # sigma 2 m along east
-    assert float(_search_window(model, st, crop)) == pytest.approx(6.0)
+    assert float(search_window(model, st, crop)) == pytest.approx(6.0)
     st.prior_cov = np.diag([1e-4, 1e-4, 1e-6])
-    assert float(_search_window(model, st, crop)) == SEARCH_MIN_WINDOW_M
+    assert float(search_window(model, st, crop)) == SEARCH_MIN_WINDOW_M
     st.prior_cov = np.diag([1e4, 1e4, 1.0])  # lost: clamped to the crop
-    assert float(_search_window(model, st, crop)) == pytest.approx(51.2 - 5.0)
+    assert float(search_window(model, st, crop)) == pytest.approx(51.2 - 5.0)
     st.prior_cov = None  # the paper's prior box: the model's own window
-    assert _search_window(model, st, crop) is None
-    assert _search_window(SimpleNamespace(cfg=SimpleNamespace(mode="lm")), st, crop) is None
+    assert search_window(model, st, crop) is None
+    assert search_window(SimpleNamespace(cfg=SimpleNamespace(mode="lm")), st, crop) is None
