@@ -258,3 +258,40 @@ def test_simulated_outage_has_no_fixes_and_is_reported(synth_root: Path, tmp_pat
 def _run(root: Path, out: Path, model: SIBCLModel, *extra: str) -> Path:
     smooth(_cfg(root, "single", *extra), out, model=model)
     return out
+
+
+def test_multi_frame_fixes_and_the_search_alternatives(synth_root: Path, tmp_path: Path) -> None:
+    model = _tiny_model()
+    s1 = smooth(_cfg(synth_root, "offline"), tmp_path / "k1", model=model)
+    s3 = smooth(_cfg(synth_root, "offline", "fix_frames=3"), tmp_path / "k3", model=model)
+    for s in (s1, s3):
+        assert {"fallback_to_odometry", "n_fixes", "alternatives_used"} <= set(s["batch"])
+    c1, c3 = (read_frames_csv(tmp_path / k / "frames.csv") for k in ("k1", "k3"))
+    # frame 0 has no earlier frame: the same fix; later frames match more points
+    assert c1["fix_east_m"][0] == pytest.approx(c3["fix_east_m"][0], abs=1e-6)
+    later = np.isfinite(c1["fix_east_m"][1:]) & np.isfinite(c3["fix_east_m"][1:])
+    assert later.any() and not np.allclose(c1["fix_east_m"][1:][later],
+                                           c3["fix_east_m"][1:][later])  # fmt: skip
+    with pytest.raises(ConfigError, match="fix_frames"):
+        _cfg(synth_root, "single", "fix_frames=3")
+
+
+def test_batch_candidates_put_the_online_choice_first() -> None:
+    from sibcl_fg.sequential.localizer import candidates
+    from sibcl_fg.sequential.records import FrameRecord
+
+    def rec(i: int, alts: int, hyp: int) -> FrameRecord:
+        r = FrameRecord(i, str(i), float(i), np.zeros(3), np.zeros(2), 0.0)
+        r.fix, r.fix_cov = np.full(3, 10.0 * i), np.eye(3)
+        r.alternatives = np.arange(alts * 3, dtype=float).reshape(alts, 3) + 100 * i
+        r.alternatives_cov = np.broadcast_to(2 * np.eye(3), (alts, 3, 3)).copy()
+        r.hypothesis = hyp
+        return r
+
+    fix, cov, alt = candidates([rec(0, 0, 0), rec(1, 2, 2), rec(2, 1, 0)])
+    assert alt is not None and alt[0].shape == (3, 2, 3)
+    np.testing.assert_array_equal(fix[1], [103.0, 104.0, 105.0])  # the second alternative
+    np.testing.assert_array_equal(alt[0][1, 1], [10.0, 10.0, 10.0])  # the fix took its place
+    assert cov[1][0, 0] == 2.0 and alt[1][1, 1, 0, 0] == 1.0
+    assert np.isnan(alt[0][0]).all() and np.isnan(alt[0][2, 1]).all()
+    assert candidates([rec(0, 0, 0)])[2] is None
