@@ -12,6 +12,14 @@ from pathlib import Path
 import typer
 
 from sibcl_fg import __version__
+from sibcl_fg.cli_checks import (
+    check_model,
+    check_option,
+    check_synth_args,
+    check_world,
+    out_dir,
+    update_latest,
+)
 from sibcl_fg.errors import EXPECTED_ERRORS
 
 app = typer.Typer(
@@ -29,13 +37,6 @@ EXIT_ERROR = 2
 """Exit status of an expected error (bad input: a config, data, checkpoint or output folder)."""
 PLOT_MAX_DPI = 1000.0
 """The finest ``plot --dpi`` (a figure is then ~10000 px wide)."""
-SYNTH_MAX_DRIVES = 100
-SYNTH_MAX_FRAMES = 100_000
-"""Frames of one generated drive at most (2.8 hours at 10 Hz, ~250 GB of images and scans)."""
-SYNTH_MAX_SIZE_M = 2000.0
-SYNTH_MAX_MARGIN_M = 500.0
-"""m: the largest town core and fields of ``synth`` (its rasters grow with the square of the
-side: 0.1 m ground cells)."""
 _state = {"verbose": False}
 
 
@@ -52,77 +53,6 @@ def _setup_logging(verbose: bool) -> None:
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
         datefmt="%H:%M:%S",
     )
-
-
-RUN_FILES = {
-    "evaluate": ("metrics.json", "per_frame.csv"),
-    "smooth": ("summary.json", "frames.csv", "trajectory.csv", "progress.npz", "INCOMPLETE"),
-}
-"""Files that make an ``--out`` folder an earlier run of the same command (a rerun replaces
-it)."""
-
-
-def _check_out(out: Path, command: str) -> None:
-    """Refuse an ``--out`` folder holding another kind of run (a training, a smooth run for
-    ``evaluate``, ...): writing there would replace its ``config.yaml``."""
-    from sibcl_fg.errors import OutputError
-
-    if not (out / "config.yaml").is_file():
-        return
-    if any((out / name).exists() for name in RUN_FILES[command]):
-        return
-    raise OutputError(
-        f"{out}: holds the config.yaml of another run (not a {command} run); choose another --out"
-    )
-
-
-def _out_dir(out: Path | None, command: str) -> tuple[Path, Path | None]:
-    """``out`` (refused when it holds another kind of run: :func:`_check_out`), or a new
-    ``outputs/<command>/<timestamp>/`` (and its base for ``latest``)."""
-    if out is not None:
-        _check_out(out, command)
-        return out, None
-    from sibcl_fg.io import timestamped_dir
-
-    base = Path("outputs") / command
-    return timestamped_dir(base), base
-
-
-def _update_latest(base: Path | None, out: Path) -> None:
-    if base is not None:
-        from sibcl_fg.io import update_latest
-
-        update_latest(base, out)
-
-
-def _check_model(model: object, path: Path | None) -> None:
-    """Range checks of the model settings a command takes (``model.solver.iterations``)."""
-    from sibcl_fg.config import ConfigError, check_nested_range
-
-    try:
-        check_nested_range(model, "solver.iterations", "model", ge=1)
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}" if path is not None else str(err)) from err
-
-
-def _check_option(hint: str, value: float | None, **bounds: float) -> None:
-    """Refuse an option's value that is not a finite number within ``bounds`` (``ge``, ``gt``,
-    ``le`` of :func:`sibcl_fg.config.check_range`) as a bad option naming it; None passes."""
-    from sibcl_fg.config import ConfigError, check_range
-
-    if value is None:
-        return
-    try:
-        check_range(hint, value, **bounds)
-    except ConfigError as err:
-        raise typer.BadParameter(str(err).removeprefix(f"{hint}: "), param_hint=hint) from None
-
-
-def _check_world(root: Path) -> None:
-    """Refuse a dataset root that a killed or failed ``synth`` left (it holds INCOMPLETE)."""
-    from sibcl_fg.io import refuse_incomplete
-
-    refuse_incomplete(root)
 
 
 def _version_callback(value: bool) -> None:
@@ -214,7 +144,7 @@ def plot(
     folder; prints its table."""
     from sibcl_fg.eval.runs import print_rows, redraw
 
-    _check_option("--dpi", dpi, gt=0, le=PLOT_MAX_DPI)
+    check_option("--dpi", dpi, gt=0, le=PLOT_MAX_DPI)
     res = redraw(run, dpi=dpi)
     print_rows(res["rows"], res["title"], res["caption"])
     typer.echo(f"wrote {len(res['plots']) + len(res['frame_plots'])} plots and {res['report']}")
@@ -252,47 +182,9 @@ def synth(
     from tqdm import tqdm
 
     from sibcl_fg.synth.export import synthesize
-    from sibcl_fg.synth.world import TOWN_STYLES
 
-    for style in (town, test_town):
-        if style is not None and style not in TOWN_STYLES:
-            raise typer.BadParameter(f"unknown town style {style!r}; use one of {TOWN_STYLES}")
-    for hint, value, ok, want in (
-        ("--seed", seed, seed >= 0, ">= 0"),
-        ("--drives", drives, drives >= 1, ">= 1"),
-        ("--drives", drives, drives <= SYNTH_MAX_DRIVES, f"<= {SYNTH_MAX_DRIVES}"),
-        ("--frames", frames, frames >= 1, ">= 1"),
-        ("--frames", frames, frames <= SYNTH_MAX_FRAMES, f"<= {SYNTH_MAX_FRAMES}"),
-        ("--size", size, size > 0 and size != float("inf"), "> 0 m"),
-        ("--size", size, size <= SYNTH_MAX_SIZE_M, f"<= {SYNTH_MAX_SIZE_M:g} m"),
-        ("--margin", margin, margin is None or 0 <= margin < float("inf"), ">= 0 m"),
-        ("--margin", margin, margin is None or margin <= SYNTH_MAX_MARGIN_M,
-         f"<= {SYNTH_MAX_MARGIN_M:g} m"),
-    ):  # fmt: skip
-        if not ok:
-            raise typer.BadParameter(f"must be {want}, got {value}", param_hint=hint)
-    options = None
-    if misregister is not None:
-        from dataclasses import astuple
-
-        from sibcl_fg.synth.export import ExportOptions
-        from sibcl_fg.synth.misregister import Misregistration
-
-        try:
-            parts = [float(x) for x in misregister.split(",")]
-            m = Misregistration.parse(parts)
-        except ValueError as err:
-            raise typer.BadParameter(str(err), param_hint="--misregister") from None
-        options = ExportOptions(misregister=astuple(m))
-    if out.exists() and not out.is_dir():
-        raise typer.BadParameter(f"{out} exists and is not a folder", param_hint="--out")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise typer.BadParameter(
-                f"{out} is not empty; choose a new folder, or --force to write into it",
-                param_hint="--out",
-            )
-        log.warning("--force: writing into the non-empty folder %s", out)
+    options = check_synth_args(town, test_town, seed, drives, frames, size, margin, out,
+                               misregister, force)  # fmt: skip
     bar = tqdm(total=0, unit="frame", desc="synth", disable=None)
 
     def on_total(n: int) -> None:
@@ -351,8 +243,8 @@ def train(
         else:
             raise typer.BadParameter("--config is required (except with --resume of a run)")
     cfg = load_train_config(config, list(overrides or []))
-    _check_model(cfg.model, config)
-    _check_world(Path(cfg.data.root))
+    check_model(cfg.model, config)
+    check_world(Path(cfg.data.root))
     summary = run_train(cfg, out, resume=resume, force=force)
     if int(os.environ.get("RANK", "0")) == 0:
         typer.echo(
@@ -395,14 +287,14 @@ def evaluate(
     from sibcl_fg.config import check_nested_range, parse_overrides
     from sibcl_fg.evaluate import evaluate as run_evaluate
 
-    _check_option("--init-lateral", init_lateral, ge=0)
-    _check_option("--init-longitudinal", init_longitudinal, ge=0)
-    _check_option("--init-yaw", init_yaw, ge=0, le=180)
+    check_option("--init-lateral", init_lateral, ge=0)
+    check_option("--init-longitudinal", init_longitudinal, ge=0)
+    check_option("--init-yaw", init_yaw, ge=0, le=180)
     given = parse_overrides(list(overrides or []))
     check_nested_range(given, "max_frames", ge=1, none_ok=True)
-    _check_model(given.get("model") or {}, None)
-    _check_world(data)
-    out, base = _out_dir(out, "evaluate")
+    check_model(given.get("model") or {}, None)
+    check_world(data)
+    out, base = out_dir(out, "evaluate")
     run_evaluate(
         data,
         split,
@@ -414,7 +306,7 @@ def evaluate(
         init_longitudinal_m=init_longitudinal,
         init_yaw_deg=init_yaw,
     )
-    _update_latest(base, out)
+    update_latest(base, out)
 
 
 @app.command()
@@ -456,12 +348,12 @@ def smooth(
         mode=mode,
         checkpoint=str(checkpoint) if checkpoint else None,
     )
-    _check_world(Path(cfg.root))
+    check_world(Path(cfg.root))
     if resume and out is None:
         raise typer.BadParameter("--resume needs the --out of the interrupted run")
-    out, base = _out_dir(out, "smooth")
+    out, base = out_dir(out, "smooth")
     summary = run_smooth(cfg, out, resume=resume)
-    _update_latest(base, out)
+    update_latest(base, out)
     m = summary["metrics"]
     typer.echo(
         json.dumps(
