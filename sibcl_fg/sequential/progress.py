@@ -84,7 +84,7 @@ def _unpack_records(z: Any) -> list[FrameRecord]:
             value = z[f"record.{f.name}"][k]
             convert = _CONVERT.get(str(f.type))
             kw[f.name] = convert(value) if convert else np.array(value, np.float64)
-            if f.name in _RAGGED:
+            if f.name in _RAGGED and len(value):  # drop the NaN padding rows
                 kw[f.name] = kw[f.name][np.isfinite(kw[f.name]).reshape(len(value), -1).all(-1)]
         if not z["prior_cov_given"][k]:
             kw["prior_cov"] = None
