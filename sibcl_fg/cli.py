@@ -40,6 +40,11 @@ PLOT_MAX_DPI = 1000.0
 _state = {"verbose": False}
 
 
+def _overrides(what: str, example: str) -> typer.models.ArgumentInfo:
+    """The ``key=value`` overrides argument of a command."""
+    return typer.Argument(None, help=f"{what} overrides key=value, e.g. {example}.")
+
+
 def _is_expected(err: BaseException) -> bool:
     """True for the errors of bad input, which name the file or key (no traceback needed)."""
     if isinstance(err, OSError) and err.filename is not None:
@@ -77,9 +82,7 @@ def _main(
 
 @app.command()
 def demo(
-    overrides: list[str] = typer.Argument(
-        None, help="Demo config overrides key=value, e.g. smooth.sample.n_points=2000 seed=302."
-    ),
+    overrides: list[str] = _overrides("Demo config", "smooth.sample.n_points=2000 seed=302"),
     data: Path = typer.Option(
         None,
         "--data",
@@ -211,9 +214,7 @@ def synth(
 
 @app.command()
 def train(
-    overrides: list[str] = typer.Argument(
-        None, help="Config overrides key=value, e.g. batch_size=2 optim.lr=1e-4."
-    ),
+    overrides: list[str] = _overrides("Config", "batch_size=2 optim.lr=1e-4"),
     config: Path = typer.Option(
         None,
         "--config",
@@ -255,9 +256,7 @@ def train(
 
 @app.command()
 def evaluate(
-    overrides: list[str] = typer.Argument(
-        None, help="Eval config overrides key=value, e.g. batch_size=4 model.solver.iterations=10."
-    ),
+    overrides: list[str] = _overrides("Eval config", "batch_size=4 model.solver.iterations=10"),
     data: Path = typer.Option(..., "--data", help="Dataset root (KITTI-CVL layout)."),
     split: Path = typer.Option(
         ..., "--split", help="Split file: one frame a line, offsets optional."
@@ -311,9 +310,7 @@ def evaluate(
 
 @app.command()
 def smooth(
-    overrides: list[str] = typer.Argument(
-        None, help="Config overrides key=value, e.g. fusion.fix.cov_scale=4 stop=200."
-    ),
+    overrides: list[str] = _overrides("Config", "fusion.fix.cov_scale=4 stop=200"),
     data: Path = typer.Option(..., "--data", help="Dataset root (raw_data/ and tiles/)."),
     drive: str = typer.Option(..., "--drive", help="<date>_drive_<NNNN>_sync."),
     checkpoint: Path = typer.Option(

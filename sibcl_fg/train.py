@@ -14,14 +14,11 @@ from typing import Any
 
 from sibcl_fg.runtime import setup_distributed
 from sibcl_fg.training import (
-    DataConfig,
     LossModule,
     ModelFactory,
-    OptimConfig,
     TrainConfig,
     Trainer,
     load_train_config,
-    seed_everything,
     split_dataset_config,
 )
 
@@ -54,14 +51,5 @@ def train(
         ctx.close()
 
 
-__all__ = [
-    "DataConfig",
-    "LossModule",
-    "OptimConfig",
-    "TrainConfig",
-    "Trainer",
-    "load_train_config",
-    "seed_everything",
-    "split_dataset_config",
-    "train",
-]
+# the names scripts and tests take from the command module (the rest: sibcl_fg.training)
+__all__ = ["LossModule", "TrainConfig", "load_train_config", "split_dataset_config", "train"]
