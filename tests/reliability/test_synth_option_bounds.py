@@ -17,7 +17,7 @@ from sibcl_fg.cli import app
 def no_generation(monkeypatch: pytest.MonkeyPatch) -> None:
     from sibcl_fg.synth import export
 
-    def synthesize(*args, **kwargs):
+    def synthesize(*args: object, **kwargs: object) -> None:
         raise AssertionError("synth went on to generate a world")
 
     monkeypatch.setattr(export, "synthesize", synthesize)
