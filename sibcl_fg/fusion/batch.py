@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -303,20 +304,8 @@ def solve_batch(
     return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset)
 
 
-def smooth_batch(
-    cfg: FusionConfig,
-    prior_pose: np.ndarray,
-    prior_cov_world: np.ndarray,
-    deltas: np.ndarray,
-    dt_s: np.ndarray,
-    fix_pose: np.ndarray,
-    fix_cov_world: np.ndarray,
-    use_fix: np.ndarray,
-    initial: np.ndarray | None = None,
-    compute_covariance: bool = True,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`solve_batch` without alternatives; returns poses (N, 3) and world covariances
-    (N, 3, 3)."""
-    res = solve_batch(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
-                      use_fix, initial, compute_covariance)  # fmt: skip
+def smooth_batch(cfg: FusionConfig, *args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`solve_batch` with the same arguments; returns only the poses (N, 3) and world
+    covariances (N, 3, 3)."""
+    res = solve_batch(cfg, *args, **kwargs)
     return res.poses, res.covs
