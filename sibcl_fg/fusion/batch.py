@@ -141,7 +141,6 @@ class _Solution:
     poses: np.ndarray  # (N, 3)
     offset: np.ndarray | None  # (N, 2) map offsets, with map_bias
     values: gtsam.Values
-    error: float
 
     def in_map(self) -> np.ndarray:
         """The poses as the map sees them (where the fixes measure them)."""
@@ -175,7 +174,7 @@ def _optimise(
     poses = np.array([[result.atPose2(X(k)).x(), result.atPose2(X(k)).y(),
                        result.atPose2(X(k)).theta()] for k in range(n)])  # fmt: skip
     offs = map_bias.read_offsets(result, n) if cfg.map_bias.enabled else None
-    return _Solution(poses, offs, result, graph.error(result))
+    return _Solution(poses, offs, result)
 
 
 def _mahalanobis2(drive: _Drive, poses: np.ndarray) -> np.ndarray:

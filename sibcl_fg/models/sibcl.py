@@ -191,10 +191,6 @@ class PointSet:
             join([s.grd_valid for s in sets]),
         )
 
-    def detach(self) -> PointSet:
-        return PointSet(self.points_level.detach(), self.mask, [f.detach() for f in self.f_grd],
-                        [a.detach() for a in self.a_grd], self.grd_valid)  # fmt: skip
-
 
 class SIBCLModel(nn.Module):
     """GaFE (shared or separate) + LMSolver; see the module docstring."""

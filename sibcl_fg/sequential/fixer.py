@@ -22,7 +22,7 @@ from sibcl_fg.data.build import RawFrame, build_sample
 from sibcl_fg.data.sample import collate_samples
 from sibcl_fg.data.sampling import frame_rng
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError
-from sibcl_fg.fusion.se2 import compose, inverse
+from sibcl_fg.fusion.se2 import compose, inverse, wrap_rad
 from sibcl_fg.geometry.geodesy import LocalFrame
 
 from .config import SmoothConfig
@@ -187,9 +187,7 @@ class SatelliteFixer:
         widen = np.diag([ALTERNATIVE_SIGMA_M**2, ALTERNATIVE_SIGMA_M**2,
                          math.radians(ALTERNATIVE_SIGMA_YAW_DEG) ** 2])  # fmt: skip
         rec.alternatives = np.stack(alts)
-        rec.alternatives[:, 2] = (
-            np.remainder(rec.alternatives[:, 2] + math.pi, 2 * math.pi) - math.pi
-        )
+        rec.alternatives[:, 2] = wrap_rad(rec.alternatives[:, 2])
         rec.alternatives_cov = np.broadcast_to(rec.fix_cov + widen, (len(alts), 3, 3)).copy()
 
     def _read_prediction(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
