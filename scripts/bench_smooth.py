@@ -43,6 +43,31 @@ def brief(m: dict | None) -> dict | None:
     return out
 
 
+def never_worse(results: list[dict], tol: float = 0.05) -> list[dict]:
+    """Per world: the fused offline median position error against the better of KISS-ICP
+    alone (mode odometry, same start) and the single-frame fixes alone (mode single); the
+    goal is ``offline <= (1 + tol) * min(odometry, single)``. Worlds lacking one of the three
+    modes are left out."""
+    rows = []
+    for world in dict.fromkeys(r["world"] for r in results):
+        med = {r["mode"]: r["estimate"]["position_m"]["median"] for r in results
+               if r["world"] == world and r["estimate"] and not r["label"]}  # fmt: skip
+        if not {"odometry", "single", "offline"} <= med.keys():
+            continue
+        best = min(med["odometry"], med["single"])
+        off = next(r for r in results if r["world"] == world and r["mode"] == "offline")
+        rows.append({
+            "world": world, "odometry_m": med["odometry"], "single_m": med["single"],
+            "offline_m": med["offline"], "online_m": (off["online"] or {}).get(
+                "position_m", {}).get("median"),
+            "better_input": "odometry" if med["odometry"] <= med["single"] else "single",
+            "ratio_to_better_input": med["offline"] / best if best > 0 else None,
+            "never_worse": med["offline"] <= (1 + tol) * best,
+            "fallback_to_odometry": (off.get("batch") or {}).get("fallback_to_odometry"),
+        })  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--data", nargs="+", required=True, help="world roots")
@@ -79,10 +104,12 @@ def main() -> None:
                 "online": brief(s.get("metrics_online")), "prior": brief(s["metrics_prior"]),
                 "fixes_alone": brief(s["metrics_fixes"]), "calibration": s.get("calibration"),
                 "outages": s.get("outages"), "simulated_outliers": s.get("simulated_outliers"),
-                "label": args.label, "overrides": args.overrides, "run_dir": str(run_dir),
+                "batch": s.get("batch"), "label": args.label, "overrides": args.overrides,
+                "run_dir": str(run_dir),
             })  # fmt: skip
     doc = {"benchmark": "sibcl-fg smooth end to end", "threads": args.threads,
-           "goal_frames_per_s_offline": 2.0, "runs": results}  # fmt: skip
+           "goal_frames_per_s_offline": {"K=1": 3.0, "K=5": 2.0}, "runs": results,
+           "never_worse": never_worse(results)}  # fmt: skip
     text = json.dumps(doc, indent=2, default=float)
     if args.out:
         Path(args.out).write_text(text + "\n")

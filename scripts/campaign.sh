@@ -16,7 +16,8 @@ if [ ! -f "$OUT/last.pt" ] && [ -f campaign/last.pt ]; then
   echo "resuming the committed campaign (campaign/last.pt) in $OUT" >&2
 fi
 while true; do
-  worlds=$(ls -d data/train/*/ 2>/dev/null | grep -v '\.tmp/$' || true)
+  # finished towns only (world.json written last; a killed synth leaves INCOMPLETE or *.tmp)
+  worlds=$(for d in data/train/*/; do [ -f "$d/world.json" ] && echo "$d"; done || true)
   [ -n "$worlds" ] || { echo "no training town in data/train yet" >&2; sleep 60; continue; }
   .venv/bin/python scripts/merge_worlds.py data/train_all $worlds --val data/val/*/ --val-every 3
   resume=""; [ -f "$OUT/last.pt" ] && resume="--resume"

@@ -5,6 +5,8 @@
 #                                 # train + val share a date folder: they are merged)
 #   scripts/gen_worlds.sh val     # 3 validation towns, seeds 201-203, 1 drive x 120 frames
 #   scripts/gen_worlds.sh test    # 9 held-out towns (3 per style), seeds 401-409, 1 drive x 120
+#   scripts/gen_worlds.sh seq     # 3 held-out sequential towns (one per style), seeds 501-503,
+#                                 # 1 drive x 300 frames (the sequential issue's drives)
 # Models and settings are chosen on `val` only; `test` is reported, never tuned on. The demo
 # uses seeds 301+. Each finished world is moved into place, so a rerun resumes; JOBS=2 runs
 # two towns at once.
@@ -17,7 +19,8 @@ case "${1:-}" in
   val) specs="suburb:201 downtown:202 rural:203"; args="--drives 1 --frames 120" ;;
   test) specs="suburb:401 downtown:402 rural:403 suburb:404 downtown:405 rural:406
                suburb:407 downtown:408 rural:409"; args="--drives 1 --frames 120" ;;
-  *) echo "usage: $0 train|val|test" >&2; exit 2 ;;
+  seq) specs="suburb:501 downtown:502 rural:503"; args="--drives 1 --frames 300" ;;
+  *) echo "usage: $0 train|val|test|seq" >&2; exit 2 ;;
 esac
 mkdir -p "data/$1"
 gen() {
