@@ -43,6 +43,11 @@ from sibcl_fg.geometry.satellite import SatelliteProjection, body_to_sat_uv
 PAD_POINT_CAM = (0.0, 0.0, 10.0)
 """Padding point (camera frame, m) when a frame has no valid point at all."""
 
+MAX_IMAGE_SIDE_PX = 8192
+MAX_POINTS = 1_000_000
+MAX_SAT_SIZE_PX = 8192
+"""Upper bounds of ``SampleConfig`` sizes: beyond them one sample alone fills the memory."""
+
 
 @dataclass
 class SampleConfig:
@@ -60,20 +65,24 @@ class SampleConfig:
     init: InitPoseConfig = field(default_factory=InitPoseConfig)
 
     def __post_init__(self) -> None:
-        from sibcl_fg.config import ConfigError
+        from sibcl_fg.config import ConfigError, check_range
 
-        checks = {
-            "n_points": self.n_points >= 1,
-            "sat_size_px": self.sat_size_px >= 16,
-            "min_depth_m": 0.0 <= self.min_depth_m < self.max_depth_m,
-            "crop_jitter_m": 0.0 <= self.crop_jitter_m <= 100.0,
-        }
-        for key, ok in checks.items():
-            if not ok:
-                raise ConfigError(
-                    f"sample.{key}: out of range ({getattr(self, key)!r}; n_points >= 1, "
-                    "sat_size_px >= 16, 0 <= min_depth_m < max_depth_m, 0 <= crop_jitter_m <= 100)"
-                )
+        # "sample.<key>: ..." -> from_dict names the dotted key (``data.sample.n_points``)
+        if self.image_size is not None:
+            size = tuple(self.image_size)
+            if len(size) != 2:
+                raise ConfigError(f"sample.image_size: expected [w, h] px, got {list(size)}")
+            for side, v in zip(("w", "h"), size, strict=True):
+                check_range(f"sample.image_size ({side} px)", v, ge=16, le=MAX_IMAGE_SIDE_PX)
+        check_range("sample.n_points", self.n_points, ge=1, le=MAX_POINTS)
+        check_range("sample.sat_size_px", self.sat_size_px, ge=16, le=MAX_SAT_SIZE_PX)
+        check_range("sample.min_depth_m", self.min_depth_m, ge=0)
+        if not self.min_depth_m < self.max_depth_m:
+            raise ConfigError(
+                f"sample.min_depth_m: must be < max_depth_m ({self.max_depth_m:g}), "
+                f"got {self.min_depth_m!r}"
+            )
+        check_range("sample.crop_jitter_m", self.crop_jitter_m, ge=0, le=100)
 
 
 def frame_key(ids: dict[str, Any]) -> str:

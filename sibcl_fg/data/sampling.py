@@ -36,10 +36,14 @@ from typing import Literal
 
 import numpy as np
 
+from sibcl_fg.config import check_range
 from sibcl_fg.geometry.map_pose import MapPose
 
 HIGHLY_ACCURATE_SCALE = (20.0, 20.0, 10.0)
 """HighlyAccurate test-line scales: longitudinal m, lateral m, yaw deg (line order a, b, c)."""
+
+MAX_INIT_OFFSET_M = 1000.0
+"""m: the widest prior half-width (a prior further off is outside any satellite crop)."""
 
 
 @dataclass
@@ -51,6 +55,12 @@ class InitPoseConfig:
     yaw_deg: float = 30.0  # deg, half-width
     seed: int = 0  # with the frame key, fixes every draw
     distribution: Literal["uniform"] = "uniform"
+
+    def __post_init__(self) -> None:
+        # "lateral_m: ..." -> from_dict names the dotted key (``data.sample.init.lateral_m``)
+        check_range("lateral_m", self.lateral_m, ge=0, le=MAX_INIT_OFFSET_M)
+        check_range("longitudinal_m", self.longitudinal_m, ge=0, le=MAX_INIT_OFFSET_M)
+        check_range("yaw_deg", self.yaw_deg, ge=0, le=180)
 
 
 def frame_rng(frame_key: str, seed: int, stream: int = 0) -> np.random.Generator:
@@ -69,9 +79,6 @@ def sample_init_offset(frame_key: str, cfg: InitPoseConfig) -> tuple[float, floa
     (the same ``frame_key`` and ``cfg.seed`` always give the same offset)."""
     if cfg.distribution != "uniform":
         raise ValueError(f"unknown init distribution {cfg.distribution!r}; use 'uniform'")
-    for name in ("lateral_m", "longitudinal_m", "yaw_deg"):
-        if not getattr(cfg, name) >= 0:
-            raise ValueError(f"InitPoseConfig.{name} must be >= 0, got {getattr(cfg, name)}")
     u = frame_rng(frame_key, cfg.seed).uniform(-1.0, 1.0, 3)
     return (
         float(u[0] * cfg.lateral_m),
@@ -102,6 +109,7 @@ def split_offsets_to_init(
 
 __all__ = [
     "HIGHLY_ACCURATE_SCALE",
+    "MAX_INIT_OFFSET_M",
     "InitPoseConfig",
     "apply_offset",
     "frame_rng",
