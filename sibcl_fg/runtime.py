@@ -3,17 +3,25 @@
 :func:`setup_distributed` joins the torchrun process group when ``WORLD_SIZE > 1`` (``env://``;
 nccl on CUDA, gloo on CPU) and returns a :class:`DistContext` (rank, world size, device);
 without torchrun it is a single-process context. :func:`resolve_device` turns a config's
-``device`` string (``auto``, ``cpu``, ``cuda``, ``cuda:N``) into a ``torch.device``.
+``device`` string (``auto``, ``cpu``, ``cuda``, ``cuda:N``, ``mps``) into a ``torch.device``;
+:func:`check_device` refuses any other string where a config is loaded.
 ``evaluate``, ``train`` and ``smooth`` share them.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+
+from sibcl_fg.errors import ConfigError
+
+DEVICES = ("auto", "cpu", "cuda", "cuda:N", "mps")
+"""The accepted ``device`` strings (N: a CUDA device index)."""
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
 
 
 @dataclass
@@ -52,8 +60,17 @@ class DistContext:
             self.owns_group = False
 
 
+def check_device(device: str, key: str = "device") -> None:
+    """Raise ``ConfigError`` naming ``key`` unless ``device`` is one of :data:`DEVICES` (torch
+    would only say so with a RuntimeError listing its two dozen backends)."""
+    if not isinstance(device, str) or not _DEVICE.fullmatch(device):
+        raise ConfigError(f"{key}: expected one of {', '.join(DEVICES)}, got {device!r}")
+
+
 def resolve_device(device: str = "auto", local_rank: int = 0) -> torch.device:
-    """``"auto"``: ``cuda:<local_rank>`` when CUDA is available, else CPU; else ``device``."""
+    """``"auto"``: ``cuda:<local_rank>`` when CUDA is available, else CPU; else ``device``
+    (checked by :func:`check_device`)."""
+    check_device(device)
     if device == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1))
@@ -85,4 +102,4 @@ def setup_distributed(device: str = "auto") -> DistContext:
     return DistContext(dist.get_rank(), dist.get_world_size(), local, dev, owns)
 
 
-__all__ = ["DistContext", "resolve_device", "setup_distributed"]
+__all__ = ["DEVICES", "DistContext", "check_device", "resolve_device", "setup_distributed"]
