@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+ROBUST_KERNELS = ("cauchy", "huber", "none")
+"""The M-estimators a fix's noise model can be wrapped in (``fix.robust``)."""
+
 
 @dataclass
 class OdomNoiseConfig:
@@ -20,6 +23,15 @@ class OdomNoiseConfig:
     sigma_yaw_per_m: float = 0.01  # deg per m travelled
     cv_sigma_xy_m: float = 2.0  # m, constant-velocity bridge of a missing odometry step
     cv_sigma_yaw_deg: float = 5.0  # deg, same
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        # a zero sigma is an infinitely certain step: gtsam's information matrix would be inf
+        for key in ("sigma_xy_m", "sigma_yaw_deg", "cv_sigma_xy_m", "cv_sigma_yaw_deg"):
+            check_range(key, getattr(self, key), gt=0)
+        for key in ("sigma_xy_per_m", "sigma_yaw_per_deg", "sigma_yaw_per_m"):
+            check_range(key, getattr(self, key), ge=0)
 
 
 @dataclass
@@ -51,6 +63,15 @@ class FixConfig:
         check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)
         check_range("max_sigma_m", self.max_sigma_m, gt=0)
         check_range("gate_reset_after", self.gate_reset_after, ge=0)
+        check_range("robust_k", self.robust_k, gt=0)
+        check_range("gate_chi2", self.gate_chi2, gt=0)
+        check_range("gate_max_sigma_m", self.gate_max_sigma_m, gt=0)
+        if self.robust not in ROBUST_KERNELS:
+            from sibcl_fg.config import ConfigError
+
+            raise ConfigError(
+                f"robust: expected one of {', '.join(ROBUST_KERNELS)}, got {self.robust!r}"
+            )
 
 
 @dataclass
@@ -136,3 +157,9 @@ class FusionConfig:
     map_bias: MapBiasConfig = field(default_factory=MapBiasConfig)
     isam_relinearize_threshold: float = 0.01  # tangent units (m, rad), iSAM2 relinearisation
     isam_relinearize_skip: int = 1  # updates between relinearisation checks
+
+    def __post_init__(self) -> None:
+        from sibcl_fg.config import check_range
+
+        check_range("isam_relinearize_threshold", self.isam_relinearize_threshold, ge=0)
+        check_range("isam_relinearize_skip", self.isam_relinearize_skip, ge=1)

@@ -18,6 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+MAX_THREADS = 1024
+"""The most KISS-ICP registration threads (``kiss.max_threads``; more than any machine has)."""
+
 
 @dataclass
 class KissConfig:
@@ -42,7 +45,7 @@ class KissConfig:
             )
         check_range("voxel_size_m", self.voxel_size_m, gt=0, none_ok=True)
         check_range("max_points_per_voxel", self.max_points_per_voxel, ge=1)
-        check_range("max_threads", self.max_threads, ge=0)
+        check_range("max_threads", self.max_threads, ge=0, le=MAX_THREADS)
 
 
 def _R_level(roll_pitch: np.ndarray) -> np.ndarray:
