@@ -24,8 +24,15 @@ from sibcl_fg.config import (
 from sibcl_fg.data.build import SampleConfig
 from sibcl_fg.fusion.config import FusionConfig
 from sibcl_fg.odometry.kiss import KissConfig
+from sibcl_fg.runtime import check_device
 
 from .modes import MODES
+
+SAT_ZOOM_RANGE = (10, 23)
+"""Slippy-map zooms of ``sat_zoom``: from 10 (~150 m/px at scale 1, a crop then spans tens of
+km and shows nothing the model can match) to 23, the deepest any tile server serves."""
+MAX_SAT_WINDOW_PX = 16384
+"""px, the widest cached feature window (a 16384 px RGB window alone is 800 MB)."""
 
 
 def _default_sample() -> SampleConfig:
@@ -91,11 +98,39 @@ class SmoothConfig:
                 f"{self.mode!r} has none (use 1)"
             )
         check_nested_range(self.model, "solver.iterations", "model", ge=1)
+        check_device(self.device)
+        self._check_satellite()
+        self._check_simulation()
+
+    def _check_satellite(self) -> None:
+        """The tile map and the cached feature windows (px of the tiles' global pixels)."""
+        check_range("sat_zoom", self.sat_zoom, ge=SAT_ZOOM_RANGE[0], le=SAT_ZOOM_RANGE[1])
+        check_range("sat_scale", self.sat_scale, ge=1, le=4)  # as the KITTI dataset's scale
+        check_range("sat_window_px", self.sat_window_px, ge=16, le=MAX_SAT_WINDOW_PX)
+        check_range("sat_window_step_px", self.sat_window_step_px, ge=1, le=self.sat_window_px)
+        check_range("sat_cache_windows", self.sat_cache_windows, ge=1)
         if self.sat_window_px < self.sample.sat_size_px + self.sat_window_step_px - 1:
             raise ConfigError(
                 f"sat_window_px={self.sat_window_px}: must be >= sample.sat_size_px + "
                 f"sat_window_step_px - 1 = {self.sample.sat_size_px + self.sat_window_step_px - 1}"
                 " so that every crop lies inside one window"
+            )
+
+    def _check_simulation(self) -> None:
+        """The simulated outages and outliers (robustness experiments)."""
+        for i, window in enumerate(self.outages_s):
+            ok = len(window) == 2 and all(math.isfinite(t) for t in window)
+            if not (ok and 0 <= window[0] < window[1]):
+                raise ConfigError(
+                    f"outages_s[{i}]: expected [start_s, end_s] with 0 <= start_s < end_s, "
+                    f"got {list(window)}"
+                )
+        rng = list(self.fix_outlier_range_m)
+        ok = len(rng) == 2 and all(math.isfinite(v) for v in rng)
+        if not (ok and 0 <= rng[0] <= rng[1] and rng[1] > 0):
+            raise ConfigError(
+                f"fix_outlier_range_m: expected [lo_m, hi_m] with 0 <= lo_m <= hi_m and "
+                f"hi_m > 0, got {rng}"
             )
 
 

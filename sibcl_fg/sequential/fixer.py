@@ -66,6 +66,26 @@ def load_model(cfg: SmoothConfig) -> tuple[Any, Path, torch.device]:
     return model, path, device
 
 
+def check_search_window(model: Any, cfg: SmoothConfig, frame: LocalFrame) -> None:
+    """Refuse, before the first frame, a model whose search window (``model.search.window_m``)
+    is wider than the ``sample.sat_size_px`` crop at the drive's metres per tile pixel: the
+    first fix (the prior box, or every fix of mode single) would search off the crop. The
+    scale is known only here, where the model, the sample config and the drive meet."""
+    model_cfg = getattr(model, "cfg", None)
+    if getattr(model_cfg, "mode", None) != "search":
+        return
+    from sibcl_fg.solver.search import check_search_fits_crop
+
+    gamma = frame.pixel_gamma(cfg.sat_zoom, cfg.sat_scale)
+    check_search_fits_crop(
+        model_cfg.search,
+        cfg.sample.sat_size_px,
+        gamma,
+        size_key="sample.sat_size_px",
+        window_key="model.search.window_m",
+    )
+
+
 def search_window(model: Any, rec: Any, crop: Any) -> torch.Tensor | None:
     """(1,) half window of the search: 3 sigma of the prior's position covariance, at least
     :data:`SEARCH_MIN_WINDOW_M`, at most the crop's half side less 5 m (None: the model's
@@ -102,6 +122,7 @@ class SatelliteFixer:
         device: torch.device,
         timing: dict[str, float],
     ) -> None:
+        check_search_window(model, cfg, frame)
         self.cfg, self.model, self.cache = cfg, model, cache
         self.calib, self.frame, self.device, self.timing = calib, frame, device, timing
         # the point sets of the last fix_frames - 1 frames, each with its pose (dx_m, dy_m,
@@ -218,4 +239,10 @@ class SatelliteFixer:
         rec.outlier = True
 
 
-__all__ = ["SEARCH_MIN_WINDOW_M", "SatelliteFixer", "load_model", "search_window"]
+__all__ = [
+    "SEARCH_MIN_WINDOW_M",
+    "SatelliteFixer",
+    "check_search_window",
+    "load_model",
+    "search_window",
+]
