@@ -12,6 +12,8 @@ degrees (REFERENCE.md, Table I). Outputs in ``out_dir``:
   :data:`sibcl_fg.eval.per_frame.CSV_COLUMNS`.
 * ``config.yaml``: the resolved :class:`EvalConfig` and the model config used.
 
+``metrics.json`` is written last, and the folder holds ``INCOMPLETE`` until all three are there.
+
 Priors: split lines that carry offsets use them (``use_split_offsets``); lines without get an
 initial pose drawn per frame from ``sample.init`` (``--init-seed``, the box
 ``--init-lateral/--init-longitudinal/--init-yaw``, by default the paper's +-10 m, +-10 m,
@@ -29,6 +31,7 @@ loop (:mod:`sibcl_fg.eval.single_frame`), and prints and writes the results.
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -45,6 +48,7 @@ from sibcl_fg.checkpoint import (
 )
 from sibcl_fg.config import (
     ConfigError,
+    check_range,
     deep_merge,
     from_dict,
     parse_overrides,
@@ -52,14 +56,19 @@ from sibcl_fg.config import (
     to_dict,
 )
 from sibcl_fg.data.build import SampleConfig
+from sibcl_fg.errors import OutputError
 from sibcl_fg.eval.metrics import print_table, table_header, table_row
 from sibcl_fg.eval.per_frame import per_frame_csv
 from sibcl_fg.eval.single_frame import metrics_of_records, run_frames
-from sibcl_fg.io import atomic_write_text
-from sibcl_fg.runtime import resolve_device, setup_distributed
-
+from sibcl_fg.io import atomic_write_text, mark_complete, mark_incomplete
+from sibcl_fg.runtime import check_device, resolve_device, setup_distributed
 
 # --------------------------------------------------------------------------- config
+MAX_BATCH_SIZE = 4096
+MAX_WORKERS = 256
+"""Upper bounds of ``batch_size`` and ``num_workers``: beyond them memory or processes run out."""
+
+
 @dataclass
 class EvalConfig:
     """What ``sibcl-fg evaluate`` runs (resolved: defaults, the checkpoint's training inputs,
@@ -78,6 +87,12 @@ class EvalConfig:
     num_workers: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     max_frames: int | None = None  # the first N frames of the split only
+
+    def __post_init__(self) -> None:
+        check_range("batch_size", self.batch_size, ge=1, le=MAX_BATCH_SIZE)
+        check_range("num_workers", self.num_workers, ge=0, le=MAX_WORKERS)
+        check_range("max_frames", self.max_frames, ge=1, none_ok=True)
+        check_device(self.device)
 
 
 def _dataset_dict(cfg: EvalConfig) -> dict[str, Any]:
@@ -212,11 +227,22 @@ def _write_results(
     cfg: EvalConfig,
     model_cfg: Any,
 ) -> None:
-    """``metrics.json``, ``per_frame.csv`` and ``config.yaml`` into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    atomic_write_text(out / "per_frame.csv", per_frame_csv(records))
-    save_config({"eval": to_dict(cfg), "model": to_dict(model_cfg)}, out)
+    """``per_frame.csv``, ``config.yaml``, then ``metrics.json`` (the file readers take for a
+    finished evaluation) into ``out``. The folder holds ``INCOMPLETE`` until all three are
+    written and an earlier run's ``metrics.json`` goes first, so that a failed write (a full
+    disk) leaves a folder that is visibly not complete; the error is one ``OutputError``
+    naming the file."""
+    try:
+        mark_incomplete(out, "sibcl-fg evaluate")
+        (out / "metrics.json").unlink(missing_ok=True)
+        atomic_write_text(out / "per_frame.csv", per_frame_csv(records))
+        save_config({"eval": to_dict(cfg), "model": to_dict(model_cfg)}, out)
+        atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+        mark_complete(out)
+    except OSError as err:
+        where = err.filename or out
+        what = os.strerror(err.errno) if err.errno else str(err)
+        raise OutputError(f"{where}: {what}; {out} is not a complete evaluation") from err
 
 
 # pipeline.py (being replaced by sibcl_fg.sequential) still imports _model_config,

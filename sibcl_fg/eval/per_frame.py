@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from sibcl_fg.errors import DataError
-from sibcl_fg.io import csv_text
+from sibcl_fg.io import csv_text, refuse_incomplete
 
 CSV_COLUMNS: tuple[str, ...] = (
     "index",  # position of the frame in the split (0-based, after blank / comment lines)
@@ -84,7 +84,9 @@ def read_per_frame_csv(path: str | Path) -> list[dict[str, Any]]:
 
 def read_run(run_dir: str | Path, need: Sequence[str] = ()) -> list[dict[str, Any]]:
     """The per-frame records of an ``evaluate`` output folder; :class:`DataError` naming the
-    file when it is missing or lacks a column of ``need`` (written by an older version)."""
+    file when it is missing or lacks a column of ``need`` (written by an older version), or
+    naming the ``INCOMPLETE`` marker of an evaluation that did not finish writing."""
+    refuse_incomplete(run_dir)
     path = Path(run_dir) / "per_frame.csv"
     if not path.is_file():
         raise DataError(f"{path}: not found (expected an `sibcl-fg evaluate` output folder)")
