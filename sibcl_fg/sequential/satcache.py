@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sibcl_fg.config import ConfigError
+from sibcl_fg.config import ConfigError, check_range
 from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError, XyzTileMap, window_crop
 from sibcl_fg.geometry.geodesy import latlon_to_pixel
 
@@ -38,6 +38,10 @@ class SatFeatureCache:
         device: torch.device,
         capacity: int = 4,
     ) -> None:
+        # SmoothConfig checks these at load; a cache made directly must not divide by zero
+        check_range("sat_window_px", window_px, ge=1)
+        check_range("sat_window_step_px", step_px, ge=1, le=window_px)
+        check_range("sat_cache_windows", capacity, ge=1)
         self.model = model
         self.tiles = tiles
         self.window_px = int(window_px)

@@ -156,6 +156,26 @@ def test_smooth_refuses_a_search_window_wider_than_the_crop() -> None:
     SatelliteFixer(cfg, model, None, None, frame, torch.device("cpu"), {})
 
 
+@pytest.mark.parametrize(
+    ("args", "key"),
+    [
+        ((256, 0, 4), "sat_window_step_px"),
+        ((256, 512, 4), "sat_window_step_px"),
+        ((256, 128, 0), "sat_cache_windows"),
+    ],
+)
+def test_satellite_cache_made_directly_checks_its_grid(
+    args: tuple[int, int, int], key: str
+) -> None:
+    """A cache made outside SmoothConfig (scripts, tests): refused, not a ZeroDivisionError at
+    the first crop."""
+    from sibcl_fg.sequential.satcache import SatFeatureCache
+
+    window, step, capacity = args
+    with pytest.raises(ConfigError, match=rf"^{key}: must be >= 1"):
+        SatFeatureCache(None, None, window, step, torch.device("cpu"), capacity)
+
+
 def test_evaluate_full_disk_leaves_a_visibly_incomplete_folder(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
