@@ -34,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sibcl_fg.config import ConfigError
+from sibcl_fg.config import ConfigError, check_range
 from sibcl_fg.data.sample import Sample
 from sibcl_fg.geometry.camera import Camera
 from sibcl_fg.solver.lm import LevelInput, LMSolver, SolverConfig
@@ -107,8 +107,11 @@ class ModelConfig:
                 "search_weight must be >= 0 and min_quality in [0, 1], got "
                 f"{self.search_weight} / {self.min_quality}"
             )
+        check_range("pab_alpha", self.pab_alpha, ge=0)
+        check_range("beta_low", self.beta_low, ge=0)  # px
         if not self.beta_low <= self.beta_high:
             raise ConfigError(f"beta_low ({self.beta_low}) must be <= beta_high ({self.beta_high})")
+        check_range("loss_clamp", self.loss_clamp, gt=0)  # px
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from sibcl_fg.config import check_range
 from sibcl_fg.geometry.satellite import SatelliteProjection
 
 from .level_system import LevelEval, LevelSystem
@@ -61,6 +62,10 @@ from .robust import get_robust_cost
 # --------------------------------------------------------------------------------------------
 
 
+MAX_ITERATIONS = 1000
+"""The most LM iterations a level (``solver.iterations``; the paper uses 20)."""
+
+
 @dataclass
 class SolverConfig:
     iterations: int = 20  # per level (paper: 20; the public code trains with 15)
@@ -73,6 +78,17 @@ class SolverConfig:
     stop_rot_rad: float = 0.00017  # rad (0.01 deg)
     min_points: int = 10  # fewer valid points -> failed
     max_step_m: float = 5.0  # m, clamp of one update's translation (robustness)
+
+    def __post_init__(self) -> None:
+        # the keys carry the section name; from_dict completes them (model.solver.iterations)
+        check_range("solver.iterations", self.iterations, ge=1)
+        check_range("solver.iterations", self.iterations, le=MAX_ITERATIONS)
+        check_range("solver.robust_scale", self.robust_scale, gt=0)
+        check_range("solver.fixed_lambda", self.fixed_lambda, ge=0)
+        check_range("solver.stop_trans_m", self.stop_trans_m, ge=0)  # 0: never stops early
+        check_range("solver.stop_rot_rad", self.stop_rot_rad, ge=0)
+        check_range("solver.min_points", self.min_points, ge=1)
+        check_range("solver.max_step_m", self.max_step_m, gt=0)
 
 
 @dataclass

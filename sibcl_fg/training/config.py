@@ -13,9 +13,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from sibcl_fg.config import ConfigError, deep_merge, load_config
+from sibcl_fg.config import ConfigError, check_range, deep_merge, load_config
 from sibcl_fg.data.build import SampleConfig
 from sibcl_fg.models import ModelConfig
+
+MAX_CROP_JITTER_M = 100.0
+"""m: the largest ``data.val_crop_jitter_m`` (``data.sample.crop_jitter_m`` has the same)."""
+MAX_BATCH_SIZE = 4096
+"""The largest ``batch_size`` / ``val_batch_size`` (frames a step; more cannot fit memory)."""
+MAX_WORKERS = 256
+"""The most DataLoader worker processes a rank (``num_workers``)."""
 
 
 @dataclass
@@ -34,6 +41,10 @@ class DataConfig:
     # sample.crop_jitter_m the training split uses
     val_crop_jitter_m: float = 0.0
 
+    def __post_init__(self) -> None:
+        # the bound of sample.crop_jitter_m, which the validation split gets this value as
+        check_range("val_crop_jitter_m", self.val_crop_jitter_m, ge=0, le=MAX_CROP_JITTER_M)
+
 
 @dataclass
 class OptimConfig:
@@ -43,6 +54,15 @@ class OptimConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.0
     grad_clip: float = 0.0  # max global gradient norm (0: no clipping)
+
+    def __post_init__(self) -> None:
+        # checked here, not by torch.optim.Adam once the data and the model are loaded
+        check_range("lr", self.lr, gt=0)
+        for i, beta in enumerate(self.betas):
+            if not 0 <= beta < 1:  # Adam's moving averages need a decay below 1 (NaN fails)
+                raise ConfigError(f"betas[{i}]: must be >= 0 and < 1, got {beta!r}")
+        check_range("weight_decay", self.weight_decay, ge=0)
+        check_range("grad_clip", self.grad_clip, ge=0)
 
 
 @dataclass
@@ -75,6 +95,14 @@ class TrainConfig:
             raise ConfigError(f"epochs: must be >= 1, got {self.epochs}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ConfigError(f"max_steps: must be >= 1 (or null: no limit), got {self.max_steps}")
+        check_range("batch_size", self.batch_size, ge=1, le=MAX_BATCH_SIZE)
+        check_range("max_time_s", self.max_time_s, gt=0, none_ok=True)
+        check_range("num_workers", self.num_workers, ge=0, le=MAX_WORKERS)
+        check_range("log_every", self.log_every, ge=1)
+        check_range("val_every", self.val_every, ge=0)  # 0: at the end of each epoch
+        check_range("val_max_frames", self.val_max_frames, ge=1, none_ok=True)
+        check_range("val_batch_size", self.val_batch_size, ge=1, le=MAX_BATCH_SIZE)
+        check_range("checkpoint_every", self.checkpoint_every, ge=1)
 
 
 def load_train_config(
