@@ -31,7 +31,9 @@ with overrides) and :func:`load_model` (the model with its weights, in eval mode
 
 from __future__ import annotations
 
+import io
 import logging
+import os
 import random
 import re
 from collections.abc import Callable, Mapping
@@ -42,8 +44,8 @@ import numpy as np
 import torch
 
 from sibcl_fg.config import ConfigError, deep_merge, from_dict, to_dict
-from sibcl_fg.errors import CheckpointError
-from sibcl_fg.io import atomic_write_file
+from sibcl_fg.errors import CheckpointError, OutputError
+from sibcl_fg.io import atomic_write_bytes
 
 FORMAT = "sibcl_fg.checkpoint/1"
 """The ``format`` tag of a checkpoint dict."""
@@ -121,7 +123,11 @@ def save_checkpoint(
     extra: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write a checkpoint dict (see the module docstring) atomically: temp file + rename, with
-    the umask's file mode; temporary files of killed saves of ``path`` are removed first."""
+    the umask's file mode; temporary files of killed saves of ``path`` are removed first.
+
+    A file that cannot be written (a full disk, no permission) raises :class:`OutputError`
+    naming ``path``; an earlier file at ``path`` is then left as it was, and no temporary
+    file stays."""
     from sibcl_fg import __version__
 
     path = Path(path)
@@ -145,7 +151,15 @@ def save_checkpoint(
         "batch_size": None if batch_size is None else int(batch_size),
         "extra": {"package_version": __version__, **dict(extra or {})},
     }
-    return atomic_write_file(path, lambda tmp: torch.save(ckpt, tmp), clean_stale=True)
+    # serialised in memory first: torch's own file writer reports a full disk as a
+    # RuntimeError naming nothing, a plain file write as an OSError naming the file
+    buf = io.BytesIO()
+    torch.save(ckpt, buf)
+    try:
+        return atomic_write_bytes(path, buf.getbuffer(), clean_stale=True)
+    except OSError as err:
+        why = os.strerror(err.errno) if err.errno else str(err)  # the path is named once
+        raise OutputError(f"{path}: cannot write the checkpoint: {why}") from err
 
 
 def _load_failure(path: Path, err: Exception) -> str:

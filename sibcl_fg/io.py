@@ -114,9 +114,11 @@ def atomic_write_file(
     return path
 
 
-def atomic_write_bytes(path: str | Path, data: bytes, clean_stale: bool = False) -> Path:
-    """Write bytes to a temporary file beside `path`, then rename it over `path`
-    (:func:`atomic_write_file`)."""
+def atomic_write_bytes(
+    path: str | Path, data: bytes | memoryview, clean_stale: bool = False
+) -> Path:
+    """Write bytes (or a buffer's, not copied) to a temporary file beside `path`, then rename
+    it over `path` (:func:`atomic_write_file`)."""
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:

@@ -40,7 +40,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from sibcl_fg.config import check_range
+from sibcl_fg.errors import ConfigError
 from sibcl_fg.geometry.satellite import SatelliteProjection, body_to_sat_uv
+
+MAX_WINDOW_M = 1000.0
+"""m: the widest ``search.window_m`` (half side; the paper's prior box is +-10 m)."""
+MAX_UPSAMPLE = 16
+"""The most lattice nodes a coarse cell on each axis (``search.upsample``)."""
+MAX_POINTS = 1_000_000
+"""The most points the search scores (``search.n_points``)."""
+MAX_TOP_K = 1000
+"""The most hypotheses the search returns (``search.top_k``)."""
 
 
 @dataclass
@@ -59,25 +70,21 @@ class SearchConfig:
     peak_radius: int = 1  # lattice nodes / yaw bins of the neighbourhood of the peak mass
 
     def __post_init__(self) -> None:
-        checks = {
-            "window_m": self.window_m > 0,
-            "window_yaw_deg": 0 <= self.window_yaw_deg <= 180,
-            "yaw_step_deg": self.yaw_step_deg > 0,
-            "upsample": int(self.upsample) >= 1,
-            "n_points": int(self.n_points) >= 1,
-            "top_k": int(self.top_k) >= 1,
-            "refine_top_k": 1 <= int(self.refine_top_k) <= int(self.top_k),
-            "min_points": int(self.min_points) >= 1,
-            "tau_init": self.tau_init > 0,
-            "peak_radius": int(self.peak_radius) >= 0,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            from sibcl_fg.config import ConfigError
-
+        # sizes with an upper bound: 1e12 would blow up the volume's memory or time
+        check_range("search.window_m", self.window_m, gt=0, le=MAX_WINDOW_M)
+        check_range("search.window_yaw_deg", self.window_yaw_deg, ge=0, le=180)
+        check_range("search.yaw_step_deg", self.yaw_step_deg, gt=0)
+        check_range("search.upsample", self.upsample, ge=1, le=MAX_UPSAMPLE)
+        check_range("search.n_points", self.n_points, ge=1, le=MAX_POINTS)
+        check_range("search.top_k", self.top_k, ge=1, le=MAX_TOP_K)
+        if not 1 <= self.refine_top_k <= self.top_k:
             raise ConfigError(
-                f"search.{bad[0]}: out of range ({getattr(self, bad[0])!r}); see SearchConfig"
+                f"search.refine_top_k: must be >= 1 and <= top_k ({self.top_k}), "
+                f"got {self.refine_top_k!r}"
             )
+        check_range("search.min_points", self.min_points, ge=1)
+        check_range("search.tau_init", self.tau_init, gt=0)
+        check_range("search.peak_radius", self.peak_radius, ge=0)
 
     def yaw_offsets_rad(self) -> Tensor:
         """(K,) yaw offsets from the prior, symmetric, 0 included."""
@@ -231,7 +238,8 @@ def pose_search(
     gamma = proj.gamma.to(dev, torch.float64)  # (B,)
     step = gamma * stride / up  # (B,) m
     max_window = float(cfg.window_m) if window_m is None else float(window_m.max())
-    _check_window(max_window, float(gamma.min()), S)
+    check_search_fits_crop(cfg, S, float(gamma.min()), max_window,
+                           "sample.sat_size_px", "model.search.window_m")  # fmt: skip
     R = window_radius(max(max_window, 1e-6), float(step.min()))
     yaw_off = cfg.yaw_offsets_rad().to(dev)
 
@@ -273,14 +281,26 @@ def pose_search(
     )
 
 
-def _check_window(window_m: float, gamma: float, sat_size_px: float) -> None:
-    """A clear error when the search window does not fit in the satellite crop."""
-    half_extent = gamma * sat_size_px / 2.0
-    if window_m > half_extent:
-        raise ValueError(
-            f"search window +-{window_m:.1f} m is larger than the satellite crop "
-            f"(+-{half_extent:.1f} m: {int(sat_size_px)} px x {gamma:.3f} m/px / 2): use a "
-            "larger sample.sat_size_px or a smaller model.search.window_m"
+def check_search_fits_crop(
+    cfg: SearchConfig,
+    sat_size_px: float,
+    meters_per_pixel: float,
+    window_m: float | None = None,
+    size_key: str = "data.sample.sat_size_px",
+    window_key: str = "model.search.window_m",
+) -> None:
+    """Raise :class:`ConfigError` naming ``size_key`` and ``window_key`` when the search window
+    (``window_m``, default ``cfg.window_m``, half side in m) is wider than half the satellite
+    crop (``sat_size_px`` px of ``meters_per_pixel`` m): the search would score poses whose
+    points fall off the crop. Call it once the crop's metres per pixel are known (a dataset's
+    first sample), before any work."""
+    window = float(cfg.window_m if window_m is None else window_m)
+    half_extent_m = float(meters_per_pixel) * float(sat_size_px) / 2.0
+    if window > half_extent_m:
+        raise ConfigError(
+            f"{size_key}: the search window {window_key} (+-{window:.1f} m) is larger than "
+            f"the satellite crop (+-{half_extent_m:.1f} m: {int(sat_size_px)} px x "
+            f"{meters_per_pixel:.3f} m/px / 2): use a larger {size_key} or a smaller {window_key}"
         )
 
 
@@ -447,8 +467,13 @@ def truth_nll(res: SearchResult, pose_prior: Tensor, pose_gt: Tensor) -> tuple[T
 
 
 __all__ = [
+    "MAX_POINTS",
+    "MAX_TOP_K",
+    "MAX_UPSAMPLE",
+    "MAX_WINDOW_M",
     "SearchConfig",
     "SearchResult",
+    "check_search_fits_crop",
     "lattice_step_m",
     "node_pose",
     "peaks",

@@ -59,9 +59,11 @@ from sibcl_fg.checkpoint import (
 from sibcl_fg.config import ConfigError, save_config
 from sibcl_fg.data.registry import make_dataset, make_loader, set_epoch
 from sibcl_fg.data.sample import Sample
+from sibcl_fg.errors import CheckpointError
 from sibcl_fg.eval.single_frame import metrics_of_records
 from sibcl_fg.models import SIBCLModel
 from sibcl_fg.runtime import DistContext
+from sibcl_fg.solver.search import check_search_fits_crop
 from sibcl_fg.training.config import TrainConfig, split_dataset_config
 from sibcl_fg.training.run_folder import append_log, guard_out_dir, truncate_log
 from sibcl_fg.training.validation import validation_records, validation_score
@@ -170,6 +172,7 @@ class Trainer:
         self.check_before_work()
         self.build_datasets()  # a bad root or split fails before any file is written
         self.build_model()
+        self.check_search_fits_crop()  # before a checkpoint's RNG state is restored
         if self.resume:
             self.load_last()
         else:
@@ -194,6 +197,8 @@ class Trainer:
         if self.cfg.batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {self.cfg.batch_size}")
         self._old_run = guard_out_dir(self.out, self.resume, self.force)
+        if self.resume and not self.last_path.is_file():
+            raise CheckpointError(f"--resume: {self.last_path} not found (nothing to resume)")
 
     def build_datasets(self) -> None:
         """The training split and, when ``data.val_split`` is set, the validation split."""
@@ -207,6 +212,16 @@ class Trainer:
             if self.cfg.val_max_frames is not None and data.dataset == "kitti":
                 vd["max_frames"] = int(self.cfg.val_max_frames)
             self.val_ds = make_dataset(data.dataset, vd)
+
+    def check_search_fits_crop(self) -> None:
+        """Refuse a search window wider than the satellite crop before any file is written:
+        the crop's metres per pixel are the dataset's, read from the first training sample.
+        Only SIBCLModel searches (another ``model_factory``'s model may ignore the setting)."""
+        model = self.cfg.model
+        if not isinstance(self.model, SIBCLModel) or model.mode != "search" or not self.train_ds:
+            return
+        gamma = self.train_ds[0].sat_proj.gamma
+        check_search_fits_crop(model.search, self.cfg.data.sample.sat_size_px, float(gamma.min()))
 
     def build_model(self) -> None:
         """The model (same initial weights on every rank) and its Adam optimizer."""
@@ -230,7 +245,7 @@ class Trainer:
     def load_last(self) -> None:
         """Resume: model, optimizer, position, best score and this rank's RNG from last.pt."""
         if not self.last_path.is_file():
-            raise FileNotFoundError(f"--resume: {self.last_path} not found (nothing to resume)")
+            raise CheckpointError(f"--resume: {self.last_path} not found (nothing to resume)")
         ckpt = load_checkpoint(self.last_path, map_location="cpu")
         load_state_checked(self.model, ckpt, self.cfg.model, source=self.last_path)
         if ckpt.get("optimizer"):
