@@ -11,6 +11,7 @@ reports of :mod:`sibcl_fg.eval.runs`, ``sibcl-fg calibrate``) use :func:`read_fr
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import numpy as np
@@ -39,26 +40,68 @@ TEXT_COLUMNS = ("frame", "fix_status")
 """The columns read as strings; every other one is a number (an empty cell reads as NaN)."""
 
 
-def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """``frames.csv`` of a run as columns (floats; ``frame`` and ``fix_status`` as strings)."""
-    path = Path(path)
+def _read_rows(path: Path) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """The header and the ``(line number, cells)`` rows of a CSV file; ``DataError`` naming the
+    file for one that cannot be read, is not UTF-8 text or is not CSV."""
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.DictReader(f))
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
-        raise DataError(f"{path}: cannot read ({err})") from err
+        raise DataError(f"{path}: cannot read ({err.strerror or err})") from err
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: not a text file (not UTF-8 at byte {err.start})") from None
+    if "\0" in text:  # the csv module reads NUL bytes as text
+        raise DataError(f"{path}: not a text file (a NUL byte at offset {text.index(chr(0))})")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader, [])
+        rows = [(reader.line_num, cells) for cells in reader if cells]
+    except csv.Error as err:  # an unterminated quote
+        raise DataError(f"{path}: not a CSV table (line {reader.line_num}: {err})") from None
+    return header, rows
+
+
+def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """``frames.csv`` of a run as columns (floats; ``frame`` and ``fix_status`` as strings).
+
+    Raises ``DataError`` naming the file (and the line and column where it applies) for a
+    file that is not UTF-8 text, lacks a column of :data:`FRAMES_COLUMNS`, has a row with
+    another number of cells than the header (a table cut mid-row by a killed writer) or a cell
+    that is not a number."""
+    path = Path(path)
+    header, rows = _read_rows(path)
+    if not header:
+        raise DataError(f"{path}: empty file (no header line)")
+    missing = [c for c in FRAMES_COLUMNS if c not in header]
+    if missing:
+        raise DataError(
+            f"{path}: not a frames.csv of sibcl-fg smooth (missing columns {missing[:4]}"
+            + (f" and {len(missing) - 4} more)" if len(missing) > 4 else ")")
+        )
     if not rows:
         raise DataError(f"{path}: no frames")
-    missing = [c for c in FRAMES_COLUMNS if c not in rows[0]]
-    if missing:
-        raise DataError(f"{path}: not a frames.csv of sibcl-fg smooth (missing {missing[:4]})")
+    for line, cells in rows:
+        if len(cells) != len(header):
+            raise DataError(
+                f"{path}: line {line} has {len(cells)} fields, the header {len(header)} "
+                "(a row cut short: the run was killed while writing?)"
+            )
+    pos = {c: header.index(c) for c in FRAMES_COLUMNS}
     out: dict[str, np.ndarray] = {}
     for c in FRAMES_COLUMNS:
-        vals = [r[c] for r in rows]
+        k = pos[c]
         if c in TEXT_COLUMNS:
-            out[c] = np.asarray(vals)
-        else:
-            out[c] = np.asarray([float(v) if v != "" else np.nan for v in vals], np.float64)
+            out[c] = np.asarray([cells[k] for _, cells in rows])
+            continue
+        vals = np.empty(len(rows), np.float64)
+        for i, (line, cells) in enumerate(rows):
+            v = cells[k]
+            try:
+                vals[i] = float(v) if v != "" else np.nan
+            except ValueError:
+                raise DataError(
+                    f"{path}: line {line}, column {c}: expected a number, got {v[:40]!r}"
+                ) from None
+        out[c] = vals
     return out
 
 
