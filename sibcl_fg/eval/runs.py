@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from sibcl_fg.errors import DataError
 from sibcl_fg.eval.report import print_table
 from sibcl_fg.eval.run_tracks import (
     METHODS,
@@ -94,24 +95,56 @@ class Run:
         return str(self.summary.get("mode", ""))
 
 
-def load_run(run_dir: str | Path) -> Run:
-    """``summary.json``, ``frames.csv`` and ``config.yaml`` of a smooth output folder."""
-    import yaml
-
-    from sibcl_fg.data.oxts import DataError
-    from sibcl_fg.eval.frames_csv import read_frames_csv
+def read_run_summary(run_dir: str | Path) -> dict[str, Any]:
+    """``summary.json`` of a finished smooth output folder; ``DataError`` naming the folder for
+    one holding :data:`~sibcl_fg.io.INCOMPLETE` or no ``summary.json`` (the last file a run
+    writes: the run did not finish), or an unreadable one."""
     from sibcl_fg.io import refuse_incomplete
 
     d = Path(run_dir)
     refuse_incomplete(d)
+    path = d / "summary.json"
+    if not path.is_file() and (d / "frames.csv").is_file():
+        raise DataError(f"{d}: no summary.json: the run did not finish (killed or failed?); "
+                        "run it again")  # fmt: skip
     try:
-        summary = json.loads((d / "summary.json").read_text())
+        summary = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise DataError(f"{d}: not a smooth output folder (summary.json: {err})") from err
+    if not isinstance(summary, dict):
+        raise DataError(f"{path}: not a smooth summary (a JSON object expected)")
+    return summary
+
+
+def check_frames_count(run_dir: str | Path, summary: Mapping[str, Any], n_rows: int) -> None:
+    """Refuse a ``frames.csv`` of ``n_rows`` rows when the run's summary counts other frames
+    (a table cut at a line boundary, or the files of two runs)."""
+    n_frames = summary.get("n_frames")
+    if isinstance(n_frames, int) and n_rows != n_frames:
+        raise DataError(f"{Path(run_dir) / 'frames.csv'}: {n_rows} frames, but summary.json has "
+                        f"n_frames {n_frames}: the table is incomplete")  # fmt: skip
+
+
+def load_run(run_dir: str | Path) -> Run:
+    """``summary.json``, ``frames.csv`` and ``config.yaml`` of a finished smooth output folder
+    (:func:`read_run_summary`, :func:`check_frames_count`)."""
+    import yaml
+
+    from sibcl_fg.eval.frames_csv import read_frames_csv
+
+    d = Path(run_dir)
+    summary = read_run_summary(d)
     frames = read_frames_csv(d / "frames.csv")
+    check_frames_count(d, summary, len(frames["frame"]))
     config: dict[str, Any] = {}
     if (d / "config.yaml").is_file():
-        config = yaml.safe_load((d / "config.yaml").read_text()) or {}
+        try:
+            config = yaml.safe_load((d / "config.yaml").read_text(encoding="utf-8")) or {}
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            problem = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise DataError(f"{d / 'config.yaml'}: not a readable config ({problem})") from None
+        if not isinstance(config, dict):
+            raise DataError(f"{d / 'config.yaml'}: not a config (a mapping expected)")
     return Run(d, summary, frames, config)
 
 
@@ -127,9 +160,14 @@ def is_demo_folder(path: str | Path) -> bool:
 
 
 def load_demo_runs(demo_dir: str | Path) -> dict[str, Run]:
-    """The runs of a demo folder that exist, by mode."""
+    """The runs of a demo folder (:data:`DEMO_MODES`), by mode; ``DataError`` naming the run
+    folder when one is missing (a report without it would silently drop its rows)."""
     d = Path(demo_dir)
-    return {m: load_run(d / m) for m in DEMO_MODES if (d / m / "frames.csv").is_file()}
+    for m in DEMO_MODES:
+        if not (d / m).is_dir():
+            raise DataError(f"{d / m}: the {m} run of the demo folder {d} is missing; run the "
+                            "demo again")  # fmt: skip
+    return {m: load_run(d / m) for m in DEMO_MODES}
 
 
 # --------------------------------------------------------------------------- the table
@@ -357,15 +395,11 @@ def redraw(run_dir: str | Path, dpi: float = 110) -> dict[str, Any]:
     """Redraw the plots and the report of a demo folder or of one smooth folder from its
     files. Returns ``{"kind", "title", "caption", "rows", "table_i", "plots", "frame_plots",
     "report"}`` (``table_i``: the Table I metrics of the single-frame run, or None)."""
-    from sibcl_fg.data.oxts import DataError
-
     d = Path(run_dir)
     plots_dir = d / "plots"
     if is_demo_folder(d):
         summary = json.loads((d / "summary.json").read_text())
         runs = load_demo_runs(d)
-        if not runs:
-            raise DataError(f"{d}: demo folder without any run ({', '.join(DEMO_MODES)})")
         truth_run = runs.get("offline") or runs.get("single") or next(iter(runs.values()))
         rows = summary.get("table", {}).get("rows") or demo_rows(runs)
         caption = summary.get("caption") or demo_caption(runs)
@@ -400,6 +434,7 @@ __all__ = [
     "TIMING_STAGES",
     "Run",
     "Track",
+    "check_frames_count",
     "demo_caption",
     "demo_rows",
     "demo_tracks",
@@ -412,6 +447,7 @@ __all__ = [
     "plot_tracks_drift",
     "plot_tracks_map",
     "print_rows",
+    "read_run_summary",
     "redraw",
     "redraw_frame_figures",
     "run_rows",
