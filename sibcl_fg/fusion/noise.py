@@ -169,10 +169,19 @@ def fit_cov_scale(
     the chi2(3) truncated at that gate, so that gross outliers do not bias the scale (a plain
     median with 20 % outliers would read the 62.5 % inlier quantile, ~1.3x too large).
     """
+    for name, q in (("quantile", quantile), ("gate_prob", gate_prob)):
+        if not 0.0 < q < 1.0:
+            raise ValueError(f"fit_cov_scale: {name} must be in (0, 1), got {q}")
+    if iterations < 0:
+        raise ValueError(f"fit_cov_scale: iterations must be >= 0, got {iterations}")
     d2 = nees(err_world, cov_world)
+    n = d2.size
     d2 = d2[np.isfinite(d2)]
     if d2.size == 0:
-        raise ValueError("fit_cov_scale: no finite NEES (no valid error / covariance pair)")
+        raise ValueError(
+            f"fit_cov_scale: no finite NEES among {n} error / covariance pairs (an error not "
+            "finite, or a covariance not finite or not positive definite)"
+        )
     scale = float(np.quantile(d2, quantile)) / chi2_3_ppf(quantile)
     gate = chi2_3_ppf(gate_prob)
     q_truncated = chi2_3_ppf(quantile * gate_prob)  # the quantile within [0, gate]

@@ -10,29 +10,73 @@ import numpy as np
 from sibcl_fg.errors import DataError
 from sibcl_fg.eval.frames_csv import read_frames_csv
 from sibcl_fg.eval.run_metrics import fix_errors_and_covariances
+from sibcl_fg.eval.runs import check_frames_count, read_run_summary
 from sibcl_fg.fusion.calibration import fit_fix_calibration
+from sibcl_fg.fusion.noise import nees
 from sibcl_fg.io import refuse_incomplete
 
 MIN_FIXES = 10
 """The fewest fixes a calibration is fitted on."""
+FIX_VARIANCES = ("fix_cov_ee", "fix_cov_nn", "fix_cov_yy")
+"""The variances (diagonal) of a fix's solver covariance in ``frames.csv``."""
 
 
-def calibrate_fixes(run_dirs: list[str | Path]) -> dict[str, Any]:
+def check_fix_covariances(path: Path, cols: dict[str, np.ndarray]) -> None:
+    """Refuse a ``frames.csv`` whose fix variances are negative, or NaN on a row with a fix:
+    no solver writes them (+inf is the solver's "no information", dropped by the fit)."""
+    has_fix = np.isfinite(np.stack([cols[c] for c in ("fix_east_m", "fix_north_m")], -1)).all(1)
+    for c in FIX_VARIANCES:
+        v = cols[c]
+        bad = np.flatnonzero((v < 0) | (np.isnan(v) & has_fix))
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(
+                f"{path}: row {i + 1} (frame {cols['frame'][i]}), column {c}: a fix's variance "
+                f"must be >= 0 (not NaN), got {v[i]} ({bad.size} such rows); not the frames.csv "
+                "of a smooth run"
+            )
+
+
+def _run_fixes(d: Path, finished: bool) -> tuple[np.ndarray, np.ndarray]:
+    """World errors (N, 3) and solver covariances (N, 3, 3) of the fixes of run ``d`` with a
+    finite error and covariance."""
+    refuse_incomplete(d)
+    summary = read_run_summary(d) if finished else None
+    path = d / "frames.csv"
+    cols = read_frames_csv(path)
+    if summary is not None:
+        check_frames_count(d, summary, len(cols["frame"]))
+    check_fix_covariances(path, cols)
+    e, c = fix_errors_and_covariances(cols)
+    ok = np.isfinite(e).all(1) & np.isfinite(c).all((1, 2))
+    return e[ok], c[ok]
+
+
+def calibrate_fixes(run_dirs: list[str | Path], *, finished: bool = False) -> dict[str, Any]:
     """Fit the covariance scale of the SIBCL fixes on runs (``frames.csv``, best of mode
     ``single`` on validation drives) so that the fixes are statistically consistent: returns
     ``{"cov_scale", "n_fixes", "nees_median_raw", "nees_median_scaled", "nees_mean_inliers",
-    "inlier_fraction", "runs"}`` (:func:`~sibcl_fg.fusion.calibration.fit_fix_calibration`)."""
+    "inlier_fraction", "runs"}`` (:func:`~sibcl_fg.fusion.calibration.fit_fix_calibration`).
+
+    ``finished`` (``sibcl-fg calibrate``): a folder must be a finished smooth run (its
+    ``summary.json``, whose frame count ``frames.csv`` must have), not just a ``frames.csv``.
+    Bad input raises ``DataError`` naming the folder or file."""
     errs, covs = [], []
     for d in run_dirs:
-        refuse_incomplete(d)
-        e, c = fix_errors_and_covariances(read_frames_csv(Path(d) / "frames.csv"))
-        ok = np.isfinite(e).all(1) & np.isfinite(c).all((1, 2))
-        errs.append(e[ok])
-        covs.append(c[ok])
+        e, c = _run_fixes(Path(d), finished)
+        errs.append(e)
+        covs.append(c)
     err, cov = np.concatenate(errs), np.concatenate(covs)
+    where = ", ".join(str(d) for d in run_dirs)
     if len(err) < MIN_FIXES:
-        raise DataError(f"calibrate: {len(err)} fixes in {run_dirs}; need >= {MIN_FIXES}")
+        raise DataError(f"calibrate: {len(err)} fixes in {where}; need >= {MIN_FIXES}")
+    n_ok = int(np.isfinite(nees(err, cov)).sum())
+    if n_ok < MIN_FIXES:  # what fit_cov_scale needs, said before its ValueError
+        raise DataError(
+            f"calibrate: {n_ok} of the {len(err)} fixes in {where} have a positive-definite "
+            f"covariance (frames.csv fix_cov_*); need >= {MIN_FIXES}"
+        )
     return {**fit_fix_calibration(err, cov), "runs": [str(d) for d in run_dirs]}
 
 
-__all__ = ["calibrate_fixes"]
+__all__ = ["MIN_FIXES", "calibrate_fixes", "check_fix_covariances"]
