@@ -36,7 +36,7 @@ log = logging.getLogger("sibcl_fg")
 EXIT_ERROR = 2
 """Exit status of an expected error (bad input: a config, data, checkpoint or output folder)."""
 PLOT_MAX_DPI = 1000.0
-"""The finest ``plot --dpi`` (a figure is then ~10000 px wide)."""
+"""The finest ``plot --dpi`` (a figure is then ~10000 px wide; the demo's ``plot_dpi`` too)."""
 _state = {"verbose": False}
 
 
@@ -284,10 +284,14 @@ def evaluate(
     --init-seed. Under torchrun the frames are sharded across the processes.
     """
     from sibcl_fg.config import check_nested_range, parse_overrides
+    from sibcl_fg.data.sampling import MAX_INIT_OFFSET_M
     from sibcl_fg.evaluate import evaluate as run_evaluate
 
-    check_option("--init-lateral", init_lateral, ge=0)
-    check_option("--init-longitudinal", init_longitudinal, ge=0)
+    for hint, value in (("--init-lateral", init_lateral),
+                        ("--init-longitudinal", init_longitudinal)):  # fmt: skip
+        check_option(hint, value, ge=0)
+        # the bound of sample.init.lateral_m / longitudinal_m; apart: the ">= 0" message stays
+        check_option(hint, value, le=MAX_INIT_OFFSET_M)
     check_option("--init-yaw", init_yaw, ge=0, le=180)
     given = parse_overrides(list(overrides or []))
     check_nested_range(given, "max_frames", ge=1, none_ok=True)
@@ -404,9 +408,9 @@ def calibrate(
     import json
 
     from sibcl_fg.io import atomic_write_text
-    from sibcl_fg.sequential import calibrate_fixes
+    from sibcl_fg.sequential.calibrate import calibrate_fixes
 
-    result = calibrate_fixes(list(run))
+    result = calibrate_fixes(list(run), finished=True)
     atomic_write_text(out, json.dumps(result, indent=2) + "\n")
     typer.echo(json.dumps(result, indent=2))
 

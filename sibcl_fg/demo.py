@@ -42,6 +42,7 @@ import numpy as np
 from sibcl_fg.config import (
     ConfigError,
     atomic_write_text,
+    check_range,
     deep_merge,
     from_dict,
     parse_overrides,
@@ -58,6 +59,14 @@ DEFAULT_DATA = DEMO_DATA_DIR / "suburb_301"
 DEMO_MARKER = ".sibcl-fg-demo-world"
 """File that :func:`generate_world` puts into each world it creates: only such a folder (or
 an empty one) is ever replaced by the demo."""
+DEMO_MAX_FRAMES = 100_000
+"""Frames of the demo's drive at most (2.8 hours at 10 Hz; ``synth --frames`` takes as many)."""
+DEMO_MAX_SIZE_M = 2000.0
+"""m: the largest generated town core (``synth --size`` takes as large; its rasters grow with
+the square of the side)."""
+DEMO_DPI_RANGE = (10.0, 1000.0)
+"""``plot_dpi`` bounds: below, a figure is a few dozen pixels; above is ``plot --dpi``'s own
+bound (``sibcl_fg.cli.PLOT_MAX_DPI``: ~10000-px figures)."""
 
 
 @dataclass
@@ -83,10 +92,17 @@ class DemoConfig:
             self.data = DEMO_DATA_DIR / f"{self.style}_{self.seed}"
         if self.frames < 2:
             raise ConfigError(f"frames: the sequential localizer needs >= 2, got {self.frames}")
-        if self.start < 0:
-            raise ConfigError(f"start: must be >= 0, got {self.start}")
-        if self.frame_figures < 0:
-            raise ConfigError(f"frame_figures: must be >= 0, got {self.frame_figures}")
+        check_range("frames", self.frames, le=DEMO_MAX_FRAMES)
+        check_range("start", self.start, ge=0)
+        check_range("frame_figures", self.frame_figures, ge=0)
+        check_range("seed", self.seed, ge=0)
+        check_range("size_m", self.size_m, gt=0, le=DEMO_MAX_SIZE_M)
+        check_range("plot_dpi", self.plot_dpi, ge=DEMO_DPI_RANGE[0], le=DEMO_DPI_RANGE[1])
+        if not self.drive and self.start + self.frames > DEMO_MAX_FRAMES:  # to be generated
+            raise ConfigError(
+                f"start: a generated drive of start + frames = {self.start + self.frames} "
+                f"frames; must be <= {DEMO_MAX_FRAMES} (or pass --drive of a world)"
+            )
         for key in ("mode", "root", "drive"):
             if key in self.smooth:
                 raise ConfigError(f"smooth.{key}: set by the demo (use data / drive instead)")
@@ -318,6 +334,7 @@ def pick_frames(names: list[str], k: int) -> list[str]:
     """``k`` frame names spread evenly over the drive (centres of ``k`` equal parts)."""
     if k <= 0 or not names:
         return []
+    k = min(k, len(names))  # every frame at most (frame_figures may exceed the frames)
     idx = np.unique(((np.arange(k) + 0.5) * len(names) / k).astype(int))
     return [names[i] for i in idx]
 
