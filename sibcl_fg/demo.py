@@ -59,14 +59,9 @@ DEFAULT_DATA = DEMO_DATA_DIR / "suburb_301"
 DEMO_MARKER = ".sibcl-fg-demo-world"
 """File that :func:`generate_world` puts into each world it creates: only such a folder (or
 an empty one) is ever replaced by the demo."""
-DEMO_MAX_FRAMES = 100_000
-"""Frames of the demo's drive at most (2.8 hours at 10 Hz; ``synth --frames`` takes as many)."""
-DEMO_MAX_SIZE_M = 2000.0
-"""m: the largest generated town core (``synth --size`` takes as large; its rasters grow with
-the square of the side)."""
-DEMO_DPI_RANGE = (10.0, 1000.0)
-"""``plot_dpi`` bounds: below, a figure is a few dozen pixels; above is ``plot --dpi``'s own
-bound (``sibcl_fg.cli.PLOT_MAX_DPI``: ~10000-px figures)."""
+DEMO_MAX_FRAMES = 100_000  # frames of a drive (2.8 h at 10 Hz), as synth --frames
+DEMO_MAX_SIZE_M = 2000.0  # m, a generated town core, as synth --size (rasters grow as its square)
+DEMO_DPI_RANGE = (10.0, 1000.0)  # plot_dpi; the top is plot --dpi's (cli.PLOT_MAX_DPI)
 
 
 @dataclass
@@ -90,19 +85,13 @@ class DemoConfig:
     def __post_init__(self) -> None:
         if self.data is None:
             self.data = DEMO_DATA_DIR / f"{self.style}_{self.seed}"
-        if self.frames < 2:
-            raise ConfigError(f"frames: the sequential localizer needs >= 2, got {self.frames}")
-        check_range("frames", self.frames, le=DEMO_MAX_FRAMES)
-        check_range("start", self.start, ge=0)
-        check_range("frame_figures", self.frame_figures, ge=0)
-        check_range("seed", self.seed, ge=0)
+        check_range("frames", self.frames, ge=2, le=DEMO_MAX_FRAMES)  # >= 2: a sequence
+        for key in ("start", "frame_figures", "seed"):
+            check_range(key, getattr(self, key), ge=0)
         check_range("size_m", self.size_m, gt=0, le=DEMO_MAX_SIZE_M)
         check_range("plot_dpi", self.plot_dpi, ge=DEMO_DPI_RANGE[0], le=DEMO_DPI_RANGE[1])
-        if not self.drive and self.start + self.frames > DEMO_MAX_FRAMES:  # to be generated
-            raise ConfigError(
-                f"start: a generated drive of start + frames = {self.start + self.frames} "
-                f"frames; must be <= {DEMO_MAX_FRAMES} (or pass --drive of a world)"
-            )
+        if not self.drive:  # the drive to generate has start + frames frames
+            check_range("start + frames", self.start + self.frames, le=DEMO_MAX_FRAMES)
         for key in ("mode", "root", "drive"):
             if key in self.smooth:
                 raise ConfigError(f"smooth.{key}: set by the demo (use data / drive instead)")

@@ -189,8 +189,8 @@ def test_plot_refuses_a_demo_folder_without_one_of_its_runs(
         ("size_m=0", "size_m: must be > 0 and <= 2000, got 0.0"),
         ("size_m=1e12", "size_m: must be > 0 and <= 2000, got 1000000000000.0"),
         ("seed=-1", "seed: must be >= 0, got -1"),
-        ("frames=1000000000000", "frames: must be <= 100000, got 1000000000000"),
-        ("start=99999", "start: a generated drive of start + frames = 100299 frames"),
+        ("frames=1000000000000", "frames: must be >= 2 and <= 100000, got 1000000000000"),
+        ("start=99999", "start + frames: must be <= 100000, got 100299"),
     ],
 )
 def test_demo_config_range_checks(override: str, message: str) -> None:
@@ -218,7 +218,7 @@ def test_demo_refuses_huge_frames_before_any_work(
     out = tmp_path / "out"
     code, err = _main("demo", "--data", str(tmp_path), "--drive", "2030_01_01_drive_0001_sync",
                       "--frames", str(10**12), "--out", str(out), capsys=capsys)  # fmt: skip
-    assert code == 2 and "frames: must be <= 100000" in err, err
+    assert code == 2 and "frames: must be >= 2 and <= 100000" in err, err
     assert not out.exists()
 
 
