@@ -55,15 +55,16 @@ def test_finite_numbers_and_free_form_sections_pass() -> None:
         ("isam_relinearize_threshold=-.inf", "isam_relinearize_threshold"),
     ],
 )
-def test_keys_without_a_range_check_are_covered(override: str, key: str) -> None:
-    with pytest.raises(ConfigError, match=rf"^{key}: must be a finite number"):
+def test_fusion_keys_refuse_non_finite_numbers(override: str, key: str) -> None:
+    # these keys have their own range checks now; either message names the key and the value
+    with pytest.raises(ConfigError, match=rf"^{key}: must be .*, got -?(nan|inf)$"):
         load_config(FusionConfig, None, [override])
 
 
 def test_a_config_s_own_check_keeps_its_message() -> None:
     with pytest.raises(ConfigError, match=r"^fix\.cov_scale: must be > 0, got nan"):
         load_config(FusionConfig, None, ["fix.cov_scale=.nan"])
-    with pytest.raises(ConfigError, match=r"^init\.yaw_deg: must be a finite number, got inf"):
+    with pytest.raises(ConfigError, match=r"^init\.yaw_deg: must be >= 0 and <= 180, got inf"):
         from_dict(SampleConfig, {"init": {"yaw_deg": float("inf")}})
     with pytest.raises(ConfigError, match=r"^max_depth_m: must be a finite number, got inf"):
         from_dict(SampleConfig, {"max_depth_m": float("inf")})
