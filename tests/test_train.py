@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from sibcl_fg.checkpoint import load_checkpoint
-from sibcl_fg.config import from_dict, load_config, to_dict
+from sibcl_fg.config import ConfigError, from_dict, load_config, to_dict
+from sibcl_fg.errors import CheckpointError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -138,7 +139,7 @@ def test_train_outputs_and_exact_resume(world_root, tmp_path):
     assert (b["step"], b["epoch"]) == (a["step"], a["epoch"]) == (5, 1)
     for k, v in a["model"].items():
         assert torch.equal(b["model"][k], v), f"resumed weights differ from uninterrupted: {k}"
-    with pytest.raises(FileNotFoundError, match="last.pt"):
+    with pytest.raises(CheckpointError, match="last.pt not found"):
         train(_cfg(world_root, max_steps=1), tmp_path / "none", resume=True,
               model_factory=StandIn, progress=False)  # fmt: skip
 
@@ -150,9 +151,20 @@ def test_resume_changed_config_keeps_steps(world_root, tmp_path):
                "val_split": None})  # fmt: skip
     train(cfg, tmp_path, model_factory=StandIn, progress=False)
     assert not (tmp_path / "best.pt").exists()  # no validation split, no best model
-    more = train(replace(cfg, max_steps=2, batch_size=1), tmp_path, resume=True,
-                 model_factory=StandIn, progress=False)  # fmt: skip
+    # the step budget may change on a resume; the batch size and the learning rate only with
+    # --force, named in the error otherwise (and the forced learning rate takes effect)
+    changed = replace(cfg, max_steps=2, batch_size=1, optim=replace(cfg.optim, lr=5e-4))
+    with pytest.raises(ConfigError, match=r"batch_size: 2 -> 1; optim.lr: 0.001 -> 0.0005 .*force"):
+        train(changed, tmp_path, resume=True, model_factory=StandIn, progress=False)
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 1  # nothing was written
+    more = train(changed, tmp_path, resume=True, force=True, model_factory=StandIn,
+                 progress=False)  # fmt: skip
     assert more["step"] == 2
+    ckpt = load_checkpoint(tmp_path / "last.pt")
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == 5e-4
+    more = train(replace(cfg, max_steps=3, batch_size=1, optim=replace(cfg.optim, lr=5e-4)),
+                 tmp_path, resume=True, model_factory=StandIn, progress=False)  # fmt: skip
+    assert more["step"] == 3  # the budget alone: no --force
 
 
 class NonFiniteOnce(StandIn):
@@ -193,7 +205,7 @@ def test_trainer_skips_a_non_finite_step(world_root, tmp_path):
 def test_max_time_stops_cleanly_and_resumes(world_root, tmp_path):
     from sibcl_fg.train import train
 
-    cfg = _cfg(world_root, max_steps=3, max_time_s=0.0, val_every=0)
+    cfg = _cfg(world_root, max_steps=3, max_time_s=1e-9, val_every=0)  # s: out of time at once
     res = train(cfg, tmp_path, model_factory=StandIn, progress=False)
     assert (res["stopped"], res["step"]) == ("max_time", 1)
     assert load_checkpoint(tmp_path / "last.pt")["step"] == 1

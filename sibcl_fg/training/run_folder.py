@@ -4,7 +4,8 @@ A run folder holds :data:`RUN_FILES` (``last.pt``, ``best.pt``, ``log.jsonl``) a
 ``config.yaml``. :func:`guard_out_dir` refuses to start a new run over an earlier one unless
 it is resumed or forced; :func:`truncate_log` drops the log lines an interrupted run wrote after
 its last checkpoint, so a resumed log reads as one uninterrupted run; :func:`append_log` adds
-one JSON line.
+one JSON line; :func:`resume_config_changes` lists how a resumed run's config differs from
+its checkpoint's.
 """
 
 from __future__ import annotations
@@ -32,6 +33,41 @@ def guard_out_dir(out: Path, resume: bool, force: bool) -> list[Path]:
     return found
 
 
+RESUME_FREE_KEYS = (
+    "max_steps", "epochs", "max_time_s",  # the step budget
+    "num_workers", "log_every", "val_every", "checkpoint_every", "device", "val_batch_size",
+    "init_weights",  # read by a fresh run only
+)  # fmt: skip
+"""Top-level keys of a :class:`TrainConfig` a resumed run may change without ``--force``:
+the step budget and settings that change neither the model nor the training's arithmetic."""
+
+
+def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict):
+        out: dict[str, Any] = {}
+        for k, v in node.items():
+            out.update(_flat(v, f"{prefix}{k}."))
+        return out
+    if isinstance(node, tuple):
+        node = list(node)
+    return {prefix[:-1]: node}
+
+
+def resume_config_changes(old: dict[str, Any] | None, new: dict[str, Any]) -> list[str]:
+    """``"key: old -> new"`` for each dotted key whose value differs between the checkpoint's
+    plain train config ``old`` and the resumed run's ``new`` (outside :data:`RESUME_FREE_KEYS`);
+    [] when ``old`` is None (a checkpoint of an older version, which kept no config)."""
+    if old is None:
+        return []
+    a, b = _flat(old), _flat(new)
+    changes = []
+    for key in sorted(set(a) | set(b)):
+        was, now = a.get(key, "<absent>"), b.get(key, "<absent>")
+        if key.split(".")[0] not in RESUME_FREE_KEYS and was != now:
+            changes.append(f"{key}: {was!r} -> {now!r}")
+    return changes
+
+
 def truncate_log(path: Path, step: int) -> None:
     """Drop the lines of ``log.jsonl`` after ``step`` (written after the last checkpoint)."""
     if not path.is_file():
@@ -52,4 +88,11 @@ def append_log(path: Path, entry: dict[str, Any]) -> None:
         f.write(json.dumps(entry) + "\n")
 
 
-__all__ = ["RUN_FILES", "append_log", "guard_out_dir", "truncate_log"]
+__all__ = [
+    "RESUME_FREE_KEYS",
+    "RUN_FILES",
+    "append_log",
+    "guard_out_dir",
+    "resume_config_changes",
+    "truncate_log",
+]

@@ -56,7 +56,7 @@ from sibcl_fg.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from sibcl_fg.config import ConfigError, save_config
+from sibcl_fg.config import ConfigError, save_config, to_dict
 from sibcl_fg.data.registry import make_dataset, make_loader, set_epoch
 from sibcl_fg.data.sample import Sample
 from sibcl_fg.errors import CheckpointError
@@ -65,7 +65,12 @@ from sibcl_fg.models import SIBCLModel
 from sibcl_fg.runtime import DistContext
 from sibcl_fg.solver.search import check_search_fits_crop
 from sibcl_fg.training.config import TrainConfig, split_dataset_config
-from sibcl_fg.training.run_folder import append_log, guard_out_dir, truncate_log
+from sibcl_fg.training.run_folder import (
+    append_log,
+    guard_out_dir,
+    resume_config_changes,
+    truncate_log,
+)
 from sibcl_fg.training.validation import validation_records, validation_score
 
 log = logging.getLogger(__name__)
@@ -247,9 +252,22 @@ class Trainer:
         if not self.last_path.is_file():
             raise CheckpointError(f"--resume: {self.last_path} not found (nothing to resume)")
         ckpt = load_checkpoint(self.last_path, map_location="cpu")
+        changes = resume_config_changes(ckpt.get("train_config"), to_dict(self.cfg))
+        if changes and not self.force:
+            raise ConfigError(
+                f"--resume: the config differs from {self.last_path}'s in "
+                f"{'; '.join(changes)} (only the step budget may change; --force continues "
+                "with the new values)"
+            )
+        if changes and self.ctx.is_main:
+            log.warning("--force: resuming with a changed config: %s", "; ".join(changes))
         load_state_checked(self.model, ckpt, self.cfg.model, source=self.last_path)
         if ckpt.get("optimizer"):
             self.optimizer.load_state_dict(ckpt["optimizer"])
+            # the saved state carries the old hyper-parameters: a forced change takes effect
+            opt = self.cfg.optim
+            for group in self.optimizer.param_groups:
+                group.update(lr=opt.lr, betas=tuple(opt.betas), weight_decay=opt.weight_decay)
         self.step, self.epoch = int(ckpt["step"]), int(ckpt["epoch"])
         self.batch_in_epoch = int(ckpt.get("batch_in_epoch", 0))
         self.best_val = ckpt.get("best_val")
