@@ -1633,7 +1633,7 @@ for _name, _ov, _key in [
     ("robust_unknown", "fusion.fix.robust=fancy", "fusion.fix.robust"),
     ("sat_cache_zero", "sat_cache_windows=0", "sat_cache_windows"),
     ("sat_window_step_zero", "sat_window_step_px=0", "sat_window_step_px"),
-    ("sat_zoom_huge", "sat_zoom=99", "zoom 99"),
+    ("sat_zoom_huge", "sat_zoom=99", "sat_zoom"),
     ("sat_scale_zero", "sat_scale=0", "sat_scale"),
     ("outage_reversed", "outages_s=[[5,1]]", "outages_s"),
     ("outage_nan", "outages_s=[[.nan,1]]", "outages_s"),
@@ -2397,6 +2397,8 @@ SWEEP_NEGATIVE_OK = {"train:seed", "init.seed", "evaluate:init-seed", "quality_c
 """Keys that take a negative value (seeds reduced modulo 2**32, coefficients)."""
 SWEEP_ZERO_OK = {
     "seed",
+    "contrast_weight",
+    "contrast_min_sep_px",
     "init.seed",
     "init-seed",
     "margin",
@@ -2450,6 +2452,10 @@ SWEEP_HUGE_BAD = {
     "val_crop_jitter_m",
     "init.yaw_deg",
     "init-yaw",
+    "init.lateral_m",
+    "init.longitudinal_m",
+    "init-lateral",
+    "init-longitudinal",
     "model.strides",
     "model.channels",
     "solver.iterations",
@@ -2483,10 +2489,11 @@ SWEEP_HUGE_BAD = {
     "kiss.min_range_m",
     "model.beta_low",
     "fix_frames",
+    "contrast_points",
 }
 """Keys where 1e12 must be refused: memory or time blow up, or it is out of the key's domain
-(a probability, a zoom level, a yaw half-width over 180 deg), or it must stay below another
-key (``min_depth_m < max_depth_m``)."""
+(a probability, a zoom level, a yaw half-width over 180 deg, a prior offset over 1 km), or it
+must stay below another key (``min_depth_m < max_depth_m``)."""
 
 
 def sweep_allowed(command: str, key: str, kind: str) -> bool:

@@ -163,10 +163,56 @@ def weighted_distance(
     return cost.sum(-1)
 
 
+def point_contrast_loss(
+    level: Any,
+    points_level: torch.Tensor,
+    pose_gt: torch.Tensor,
+    proj: SatelliteProjection,
+    sat_size_px: int,
+    mask: torch.Tensor,
+    *,
+    n_points: int = 256,
+    tau: float = 0.1,
+    min_sep_px: float = 1.0,
+) -> torch.Tensor:
+    """InfoNCE of the points' ground features against the satellite features at their true
+    places, ``(B,)``: each point's ground feature should be closer (cosine, temperature
+    ``tau``) to the satellite feature under it at ``pose_gt`` than to the satellite features
+    under the frame's other points. No solver is involved: the features learn where a point
+    belongs from the truth alone, as the cross-view classification losses train.
+
+    Up to ``n_points`` points per frame take part (the first valid ones: the points are a random
+    sample already); a negative closer than ``min_sep_px`` level pixels to the positive is left
+    out (it shows nearly the same satellite pixel, not another place). A frame with fewer than
+    two valid points gets 0."""
+    uv = body_to_sat_uv(points_level, pose_gt, proj)
+    valid = proj.valid(uv) & level.grd_valid & mask
+    n = min(int(n_points), int(valid.shape[-1]))
+    # the first n valid points of each frame (stable: index order among the valid)
+    order = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[..., :n]
+    uv_k = torch.gather(uv, 1, order[..., None].expand(-1, -1, 2))
+    ok = torch.gather(valid, 1, order)
+    f_grd = torch.gather(level.f_grd, 1, order[..., None].expand(-1, -1, level.f_grd.shape[-1]))
+    f_sat = sample_satellite(level.F_sat, uv_k, sat_size_px)
+    logits = torch.einsum("bic,bjc->bij", f_grd, f_sat) / tau
+    px = float(sat_size_px) / float(level.F_sat.shape[-1])  # crop px per level px
+    near = torch.cdist(uv_k, uv_k) < min_sep_px * px
+    eye = torch.eye(n, dtype=torch.bool, device=uv.device)
+    drop = (near & ~eye) | ~ok[:, None, :]
+    # a large finite value, not -inf: a row with no valid point stays finite in its backward
+    logits = logits.masked_fill(drop, -1e4)
+    nll = -torch.diagonal(logits.log_softmax(-1), dim1=-2, dim2=-1)  # (B, n)
+    nll = torch.where(ok, nll, torch.zeros_like(nll))
+    count = ok.sum(-1)
+    loss = nll.sum(-1) / count.clamp(min=1)
+    return torch.where(count >= 2, loss, torch.zeros_like(loss))
+
+
 __all__ = [
     "RPRB_ROBUST_PX",
     "pab_beta",
     "pab_loss",
+    "point_contrast_loss",
     "point_costs",
     "robust_distance",
     "reprojection_loss",

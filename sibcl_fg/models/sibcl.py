@@ -41,7 +41,14 @@ from sibcl_fg.solver.lm import LevelInput, LMSolver, SolverConfig
 from sibcl_fg.solver.search import SearchConfig, SearchResult, pose_search, truth_nll
 
 from .gafe import GaFE, check_levels, sample_image_points
-from .losses import RPRB_ROBUST_PX, pab_beta, pab_loss, point_costs, reprojection_loss
+from .losses import (
+    RPRB_ROBUST_PX,
+    pab_beta,
+    pab_loss,
+    point_contrast_loss,
+    point_costs,
+    reprojection_loss,
+)
 
 FLAT_GROUND_HEIGHT_M = 1.65
 """m: camera height above the ground plane of the flat-ground ablation (HighlyAccurate)."""
@@ -81,6 +88,12 @@ class ModelConfig:
     beta_low: float = 10.0  # px, mean reprojection distance at the prior: below -> beta = 0
     beta_high: float = 50.0  # cap of beta
     loss_clamp: float = 50.0  # px, clamp of the robust reprojection distance
+    # weight of the point-feature InfoNCE at the true pose (every level; 0 = off): trains the
+    # features from the truth without the solver (losses.point_contrast_loss)
+    contrast_weight: float = 0.0
+    contrast_points: int = 256  # points per frame in the InfoNCE
+    contrast_tau: float = 0.1  # temperature of the cosine similarities
+    contrast_min_sep_px: float = 1.0  # level px: nearer negatives are left out
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -112,6 +125,10 @@ class ModelConfig:
         if not self.beta_low <= self.beta_high:
             raise ConfigError(f"beta_low ({self.beta_low}) must be <= beta_high ({self.beta_high})")
         check_range("loss_clamp", self.loss_clamp, gt=0)  # px
+        check_range("contrast_weight", self.contrast_weight, ge=0)
+        check_range("contrast_points", self.contrast_points, ge=2, le=100000)
+        check_range("contrast_tau", self.contrast_tau, gt=0)
+        check_range("contrast_min_sep_px", self.contrast_min_sep_px, ge=0)
 
 
 def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
@@ -436,8 +453,9 @@ class SIBCLModel(nn.Module):
 
     # ------------------------------------------------------------------ loss
     def loss(self, batch: Sample, pred: dict[str, Any]) -> dict[str, torch.Tensor]:
-        """``{"total", "rprb", "pab", "beta", "rprb_init"}``: batch means (``total``
-        differentiable); elements whose loss is not finite are left out of ``total``."""
+        """``{"total", "rprb", "search_nll", "pab", "contrast", "beta", "rprb_init"}``: batch
+        means (``total`` differentiable); elements whose loss is not finite are left out of
+        ``total``."""
         cfg = self.cfg
         pts, mask = pred["points_level"], pred["points_mask"]
         proj = batch.sat_proj
@@ -471,7 +489,17 @@ class SIBCLModel(nn.Module):
             l_pab = torch.where(common.any(-1), l_pab, torch.zeros_like(l_pab))
         else:
             l_pab = torch.zeros_like(l_rprb)
+        if cfg.contrast_weight > 0:
+            S = int(pred.get("sat_size_px", batch.satellite.shape[-1]))
+            l_contrast = torch.stack([
+                point_contrast_loss(level, pts, gt, proj, S, mask, n_points=cfg.contrast_points,
+                                    tau=cfg.contrast_tau, min_sep_px=cfg.contrast_min_sep_px)
+                for level in pred["levels"]
+            ]).mean(0).to(l_rprb.dtype)  # fmt: skip
+        else:
+            l_contrast = torch.zeros_like(l_rprb)
         per = l_rprb + beta * l_pab + cfg.search_weight * l_search
+        per = per + cfg.contrast_weight * l_contrast
         ok = torch.isfinite(per)
         total = torch.where(ok, per, torch.zeros_like(per)).sum() / ok.sum().clamp(min=1)
         return {
@@ -479,6 +507,7 @@ class SIBCLModel(nn.Module):
             "rprb": l_rprb.detach().mean(),
             "search_nll": l_search.detach().mean(),
             "pab": l_pab.detach().mean(),
+            "contrast": l_contrast.detach().mean(),
             "beta": beta.mean(),
             "rprb_init": l_init.mean(),
         }

@@ -53,16 +53,19 @@ def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: node}
 
 
-def resume_config_changes(old: dict[str, Any] | None, new: dict[str, Any]) -> list[str]:
+def resume_config_changes(
+    old: dict[str, Any] | None, new: dict[str, Any], defaults: dict[str, Any] | None = None
+) -> list[str]:
     """``"key: old -> new"`` for each dotted key whose value differs between the checkpoint's
     plain train config ``old`` and the resumed run's ``new`` (outside :data:`RESUME_FREE_KEYS`);
-    [] when ``old`` is None (a checkpoint of an older version, which kept no config)."""
+    [] when ``old`` is None (a checkpoint of an older version, which kept no config). A key the
+    checkpoint does not know (added by a later version) counts as its value in ``defaults``."""
     if old is None:
         return []
-    a, b = _flat(old), _flat(new)
+    a, b, d = _flat(old), _flat(new), _flat(defaults or {})
     changes = []
     for key in sorted(set(a) | set(b)):
-        was, now = a.get(key, "<absent>"), b.get(key, "<absent>")
+        was, now = a.get(key, d.get(key, "<absent>")), b.get(key, "<absent>")
         if key.split(".")[0] not in RESUME_FREE_KEYS and was != now:
             changes.append(f"{key}: {was!r} -> {now!r}")
     return changes

@@ -252,7 +252,9 @@ class Trainer:
         if not self.last_path.is_file():
             raise CheckpointError(f"--resume: {self.last_path} not found (nothing to resume)")
         ckpt = load_checkpoint(self.last_path, map_location="cpu")
-        changes = resume_config_changes(ckpt.get("train_config"), to_dict(self.cfg))
+        changes = resume_config_changes(
+            ckpt.get("train_config"), to_dict(self.cfg), to_dict(TrainConfig())
+        )
         if changes and not self.force:
             raise ConfigError(
                 f"--resume: the config differs from {self.last_path}'s in "

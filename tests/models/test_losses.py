@@ -12,6 +12,7 @@ from sibcl_fg.geometry.satellite import SatelliteProjection, body_to_sat_uv
 from sibcl_fg.models.losses import (
     pab_beta,
     pab_loss,
+    point_contrast_loss,
     point_costs,
     reprojection_loss,
     robust_distance,
@@ -157,3 +158,45 @@ def test_sample_satellite_convention() -> None:
     got = sample_satellite(feat, uv, S)[0]
     assert torch.allclose(got[0], torch.tensor([5.0, 2.0]))
     assert torch.allclose(got[1], (uv[0, 1] + 0.5) / s - 0.5, atol=1e-5)
+
+
+def test_point_contrast_loss_ranks_the_true_place() -> None:
+    """Ground features equal to the satellite's at the truth give a lower InfoNCE than ones
+    shuffled between points; a gradient step on the ground features lowers it; masked and
+    out-of-crop points take no part; a frame with < 2 valid points gets 0 (finite backward)."""
+    S = 128
+    pts, proj, gt = _setup(S=S)
+    level = _level(pts, proj, gt, S)
+    mask = torch.ones(pts.shape[:2], dtype=torch.bool)
+    kw = {"n_points": 64, "tau": 0.1, "min_sep_px": 1.0}
+    right = point_contrast_loss(level, pts, gt, proj, S, mask, **kw)
+    perm = torch.randperm(pts.shape[1], generator=torch.Generator().manual_seed(1))
+    shuffled = SimpleNamespace(**{**vars(level), "f_grd": level.f_grd[:, perm]})
+    wrong = point_contrast_loss(shuffled, pts, gt, proj, S, mask, **kw)
+    assert right.shape == (2,) and bool((right < 0.5 * wrong).all()), (right, wrong)
+    assert bool((right < math.log(64)).all())  # better than the uniform guess
+    # the loss learns: one gradient step on the ground features lowers it
+    f = shuffled.f_grd.clone().requires_grad_(True)
+    loss = point_contrast_loss(SimpleNamespace(**{**vars(level), "f_grd": f}), pts, gt, proj,
+                               S, mask, **kw).sum()  # fmt: skip
+    loss.backward()
+    stepped = SimpleNamespace(**{**vars(level), "f_grd": (f - 0.5 * f.grad).detach()})
+    assert point_contrast_loss(stepped, pts, gt, proj, S, mask, **kw).sum() < loss
+    # only masked points: 0 and a finite gradient
+    none = torch.zeros_like(mask)
+    none[:, :1] = True
+    f = level.f_grd.clone().requires_grad_(True)
+    out = point_contrast_loss(SimpleNamespace(**{**vars(level), "f_grd": f}), pts, gt, proj, S,
+                              none, **kw)  # fmt: skip
+    assert out.tolist() == [0.0, 0.0]
+    out.sum().backward()
+    assert torch.isfinite(f.grad).all()
+    # the masked-out points do not change the loss of the others
+    part = mask.clone()
+    part[:, 100:] = False
+    a = point_contrast_loss(level, pts, gt, proj, S, part, **kw)
+    changed = level.f_grd.clone()
+    changed[:, 100:] = -changed[:, 100:]
+    b = point_contrast_loss(SimpleNamespace(**{**vars(level), "f_grd": changed}), pts, gt, proj,
+                            S, part, **kw)  # fmt: skip
+    assert torch.allclose(a, b)

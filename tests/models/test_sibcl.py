@@ -195,6 +195,21 @@ def test_loss_without_pab() -> None:
     assert loss["total"].item() == pytest.approx(loss["rprb"].item(), rel=1e-6)
 
 
+def test_contrast_loss_enters_the_total_with_its_weight() -> None:
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    torch.manual_seed(0)
+    model = SIBCLModel(ModelConfig(contrast_weight=0.5, **SMALL))
+    pred = model(batch)
+    on = model.loss(batch, pred)
+    model.cfg.contrast_weight = 0.0
+    off = model.loss(batch, pred)
+    assert off["contrast"].item() == 0.0 and on["contrast"].item() > 0.0
+    want = off["total"].item() + 0.5 * on["contrast"].item()
+    assert on["total"].item() == pytest.approx(want, rel=1e-5)
+    with pytest.raises(ConfigError, match="contrast_tau"):
+        from_dict(ModelConfig, {"contrast_tau": 0})
+
+
 # ------------------------------------------------------------------ overfitting the synthetic world
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory: pytest.TempPathFactory) -> Path:
