@@ -2490,6 +2490,7 @@ SWEEP_HUGE_BAD = {
     "model.beta_low",
     "fix_frames",
     "contrast_points",
+    "fix_search_min_m",
 }
 """Keys where 1e12 must be refused: memory or time blow up, or it is out of the key's domain
 (a probability, a zoom level, a yaw half-width over 180 deg, a prior offset over 1 km), or it

@@ -75,6 +75,9 @@ class SmoothConfig:
     fix_frames: int = 1
     # the search's other strong modes go to the fusion as alternative fixes (hypotheses)
     fix_alternatives: bool = True
+    # m, smallest half window of a fix's search around the fused prior (3 sigma of its
+    # covariance, up to the crop): a wide floor lets a fix refute an overconfident prior
+    fix_search_min_m: float = 3.0
     # frames between two saves of the progress (OUT/progress.npz) that --resume continues
     # from after a killed run (0: never saved)
     checkpoint_every_frames: int = 200
@@ -92,6 +95,7 @@ class SmoothConfig:
         check_range("fix_outlier_fraction", self.fix_outlier_fraction, ge=0, le=1)
         check_range("checkpoint_every_frames", self.checkpoint_every_frames, ge=0)
         check_range("fix_frames", self.fix_frames, ge=1, le=50)
+        check_range("fix_search_min_m", self.fix_search_min_m, gt=0, le=1000)
         if self.fix_frames > 1 and not MODES[self.mode].odometry:
             raise ConfigError(
                 f"fix_frames: {self.fix_frames} frames need the odometry between them; mode "

@@ -32,7 +32,8 @@ from .satcache import SatFeatureCache
 log = logging.getLogger(__name__)
 
 SEARCH_MIN_WINDOW_M = 3.0
-"""m: the smallest half window of the search around a fused prior."""
+"""m: the default smallest half window of the search around a fused prior
+(``SmoothConfig.fix_search_min_m``)."""
 
 OUTLIER_STREAM = 7
 """Random stream of :func:`~sibcl_fg.data.sampling.frame_rng` for the simulated outliers."""
@@ -86,10 +87,12 @@ def check_search_window(model: Any, cfg: SmoothConfig, frame: LocalFrame) -> Non
     )
 
 
-def search_window(model: Any, rec: Any, crop: Any) -> torch.Tensor | None:
+def search_window(
+    model: Any, rec: Any, crop: Any, min_window_m: float = SEARCH_MIN_WINDOW_M
+) -> torch.Tensor | None:
     """(1,) half window of the search: 3 sigma of the prior's position covariance, at least
-    :data:`SEARCH_MIN_WINDOW_M`, at most the crop's half side less 5 m (None: the model's
-    configured window, e.g. the paper's prior box of frame 0 or mode single)."""
+    ``min_window_m``, at most the crop's half side less 5 m (None: the model's configured
+    window, e.g. the paper's prior box of frame 0 or mode single)."""
     if getattr(model.cfg, "mode", "lm") != "search" or rec.prior_cov is None:
         return None
     C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
@@ -97,7 +100,7 @@ def search_window(model: Any, rec: Any, crop: Any) -> torch.Tensor | None:
         return None
     sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
     half = crop.gamma * crop.size / 2.0 - 5.0
-    w = min(max(3.0 * sigma, SEARCH_MIN_WINDOW_M), half)
+    w = min(max(3.0 * sigma, min_window_m), half)
     return torch.tensor([w], dtype=torch.float64)
 
 
@@ -149,7 +152,8 @@ class SatelliteFixer:
         batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
         self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
         points = self._points(batch, step)
-        pred = self.model.predict(batch, levels, search_window(self.model, rec, crop), points)
+        window = search_window(self.model, rec, crop, self.cfg.fix_search_min_m)
+        pred = self.model.predict(batch, levels, window, points)
         self.timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3
         self.timing["lm_s"] += pred["timing"]["lm_ms"] / 1e3
         self._read_prediction(pred, crop, rec)

@@ -202,6 +202,7 @@ def test_smooth_sizes_the_window_from_the_prior_covariance() -> None:
     assert float(search_window(model, st, crop)) == pytest.approx(6.0)
     st.prior_cov = np.diag([1e-4, 1e-4, 1e-6])
     assert float(search_window(model, st, crop)) == SEARCH_MIN_WINDOW_M
+    assert float(search_window(model, st, crop, min_window_m=10.0)) == 10.0  # fix_search_min_m
     st.prior_cov = np.diag([1e4, 1e4, 1.0])  # lost: clamped to the crop
     assert float(search_window(model, st, crop)) == pytest.approx(51.2 - 5.0)
     st.prior_cov = None  # the paper's prior box: the model's own window
