@@ -2393,10 +2393,11 @@ def run_case(c: Case, fx: Fixtures, work: Path) -> Result:
 SWEEP_VALUES = {"negative": -1, "zero": 0, "nan": ".nan", "inf": ".inf", "huge": "1e12"}
 """The values of the key sweep (YAML spelling of the override)."""
 
-SWEEP_NEGATIVE_OK = {"train:seed", "init.seed", "evaluate:init-seed", "quality_coef"}
+SWEEP_NEGATIVE_OK = {"train:seed", "init.seed", "evaluate:init-seed", "quality_coef", "min_z_m"}
 """Keys that take a negative value (seeds reduced modulo 2**32, coefficients)."""
 SWEEP_ZERO_OK = {
     "seed",
+    "min_z_m",
     "contrast_weight",
     "contrast_min_sep_px",
     "init.seed",
@@ -2491,6 +2492,7 @@ SWEEP_HUGE_BAD = {
     "fix_frames",
     "contrast_points",
     "fix_search_min_m",
+    "min_z_m",
 }
 """Keys where 1e12 must be refused: memory or time blow up, or it is out of the key's domain
 (a probability, a zoom level, a yaw half-width over 180 deg, a prior offset over 1 km), or it

@@ -276,6 +276,21 @@ def test_multi_frame_fixes_and_the_search_alternatives(synth_root: Path, tmp_pat
         _cfg(synth_root, "single", "fix_frames=3")
 
 
+def test_offline_batch_weighs_the_fixes_the_online_gate_refused(
+    synth_root: Path, tmp_path: Path
+) -> None:
+    """A gate so tight that the online pass refuses the fixes after the first: the batch
+    still gets every gated fix (the online gate's choices do not bind it)."""
+    over = ("fusion.fix.gate_chi2=1e-9", "fusion.fix.gate_reset_after=0",
+            "fusion.fix.gate_max_sigma_m=1e4", "fusion.fix.max_sigma_m=1e4")  # fmt: skip
+    s = smooth(_cfg(synth_root, "offline", *over), tmp_path / "off", model=_tiny_model())
+    cols = read_frames_csv(tmp_path / "off" / "frames.csv")
+    status = list(cols["fix_status"])
+    n_gate, n_used = status.count("gate"), status.count("used")
+    assert n_gate >= 1, status
+    assert s["batch"]["n_fixes"] == n_gate + n_used
+
+
 def test_batch_candidates_put_the_online_choice_first() -> None:
     from sibcl_fg.sequential.localizer import candidates
     from sibcl_fg.sequential.records import FrameRecord

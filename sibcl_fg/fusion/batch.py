@@ -6,7 +6,11 @@ The graph is the online one (:mod:`sibcl_fg.fusion.online`): a Gaussian prior on
 one robust ``gtsam.PriorFactorPose2`` per fix. A frame may offer alternative fixes (the search's
 other strong modes): the smoother then solves a max-mixture by alternation: solve, give each
 frame the candidate nearest the estimate (Mahalanobis), solve again, until no frame changes
-(at most ``hypotheses.max_rounds``). At the end the fixes are checked against the result: when
+(at most ``hypotheses.max_rounds``). The solve runs from two starts, the given one (e.g. the
+online estimate) and dead reckoning moved rigidly onto the fixes (:func:`fix_aligned_start`),
+and keeps the one with the lower graph error: an online run that locked onto a few wrong
+fixes and gated the good ones does not pin the batch to its mistake. At the end the fixes are
+checked against the result: when
 too few agree with it (``fallback``), every fix is dropped and the drive is the prior plus
 odometry, flagged in :class:`BatchResult` so that a summary can say so.
 """
@@ -75,6 +79,7 @@ class _Drive:
     cand_cov: np.ndarray  # (N, K, 3, 3) their floored world covariances
     valid: np.ndarray  # (N, K) usable candidates
     start: np.ndarray  # (N, 3) the first linearisation point
+    dead: np.ndarray  # (N, 3) dead reckoning from the prior
     step_m: np.ndarray  # (N-1,) distance travelled in each odometry step
     jumps: np.ndarray  # frames where the map offset may jump (map_bias)
     offset0: np.ndarray | None  # (N, 2) the map offsets the jumps give (map_bias)
@@ -230,9 +235,8 @@ def _prepare(
         X(0), pose2(T_prior), gaussian(world_to_body_cov(C_prior, T_prior[2]))
     )
     cand_pose, cand_cov, valid = _candidates(cfg, fix_pose, fix_cov_world, use_fix, alternatives)
-    start = (
-        dead_reckon(T_prior, filled) if initial is None else as_array("initial", initial, (n, 3))
-    )
+    dead = dead_reckon(T_prior, filled)
+    start = dead if initial is None else as_array("initial", initial, (n, 3))
     log.debug("batch: %d frames, %d bridged steps", n, int(bridged.sum()))
     step_m = np.hypot(filled[:, 0], filled[:, 1])
     jumps, offset0 = np.zeros(0, dtype=int), None
@@ -242,7 +246,61 @@ def _prepare(
         jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_en, start[:, :2], valid.any(1))
         offset0 = map_bias.jump_offsets(n, jumps, steps)
         log.info("batch: map offset may jump at frames %s", jumps.tolist())
-    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start, step_m, jumps, offset0)
+    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start, dead, step_m, jumps, offset0)
+
+
+FIX_ALIGN_RADIUS_M = 3.0
+"""m: a fix within this distance of the moved dead reckoning counts for its alignment."""
+FIX_ALIGN_HYPOTHESES = 200
+"""At most this many fixes (evenly spread) are tried as the anchor of the alignment."""
+
+
+def fix_aligned_start(
+    dead: np.ndarray, fix_pose: np.ndarray, valid: np.ndarray
+) -> np.ndarray | None:
+    """Dead reckoning ``dead`` (N, 3) moved by the SE(2) motion that puts it onto one fix
+    (pose and yaw) and brings the most fixes ``fix_pose`` (N, 3, usable where ``valid``)
+    within :data:`FIX_ALIGN_RADIUS_M` (ties: the smaller sum of those distances); None with
+    fewer than 3 usable fixes. Odometry drift makes this a local agreement only, which is all
+    a starting point needs."""
+    idx = np.flatnonzero(valid)
+    if len(idx) < 3:
+        return None
+    anchors = idx[np.unique(np.linspace(0, len(idx) - 1, min(len(idx), FIX_ALIGN_HYPOTHESES))
+                            .astype(int))]  # fmt: skip
+    dyaw = wrap_rad(fix_pose[anchors, 2] - dead[anchors, 2])  # (H,)
+    c, s = np.cos(dyaw), np.sin(dyaw)
+    R = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (H, 2, 2)
+    t = fix_pose[anchors, :2] - np.einsum("hij,hj->hi", R, dead[anchors, :2])
+    moved = np.einsum("hij,mj->hmi", R, dead[idx, :2]) + t[:, None]  # (H, M, 2)
+    d = np.linalg.norm(moved - fix_pose[idx, :2], axis=-1)
+    near = d < FIX_ALIGN_RADIUS_M
+    score = near.sum(1) - np.where(near, d, 0.0).sum(1) / (FIX_ALIGN_RADIUS_M * (len(idx) + 1))
+    h = int(np.argmax(score))
+    out = dead.copy()
+    out[:, :2] = dead[:, :2] @ R[h].T + t[h]
+    out[:, 2] = wrap_rad(dead[:, 2] + dyaw[h])
+    return out
+
+
+def _solve_from(
+    cfg: FusionConfig, drive: _Drive, start: np.ndarray
+) -> tuple[_Solution, np.ndarray, int, gtsam.NonlinearFactorGraph]:
+    """LM from ``start`` with the alternation over the candidates: (solution, choice, rounds
+    that changed it, the final graph)."""
+    # the first usable candidate (the fix itself unless it is unusable)
+    choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
+    graph = _graph(cfg, drive, choice)
+    sol = _optimise(cfg, drive, graph, start)
+    rounds = 0
+    while drive.cand_pose.shape[1] > 1 and rounds < cfg.hypotheses.max_rounds:
+        new = _nearest(drive, sol.in_map())
+        if np.array_equal(new, choice):
+            break
+        choice, rounds = new, rounds + 1
+        graph = _graph(cfg, drive, choice)
+        sol = _optimise(cfg, drive, graph, sol.poses, sol.offset)
+    return sol, choice, rounds, graph
 
 
 def solve_batch(
@@ -272,18 +330,15 @@ def solve_batch(
     drive = _prepare(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
                      use_fix, initial, alternatives)  # fmt: skip
     n = len(drive.start)
-    # the first usable candidate (the fix itself unless it is unusable)
-    choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
-    graph = _graph(cfg, drive, choice)
-    sol = _optimise(cfg, drive, graph, drive.start)
-    rounds = 0
-    while drive.cand_pose.shape[1] > 1 and rounds < cfg.hypotheses.max_rounds:
-        new = _nearest(drive, sol.in_map())
-        if np.array_equal(new, choice):
-            break
-        choice, rounds = new, rounds + 1
-        graph = _graph(cfg, drive, choice)
-        sol = _optimise(cfg, drive, graph, sol.poses, sol.offset)
+    sol, choice, rounds, graph = _solve_from(cfg, drive, drive.start)
+    aligned = fix_aligned_start(drive.dead, drive.cand_pose[:, 0], drive.valid[:, 0])
+    if aligned is not None:
+        other = _solve_from(cfg, drive, aligned)
+        err, err_other = graph.error(sol.values), other[3].error(other[0].values)
+        if err_other < err:
+            log.info("batch: the start aligned to the fixes gives a lower error (%.1f < %.1f)",
+                     err_other, err)  # fmt: skip
+            sol, choice, rounds, graph = other
     inlier = _agreeing(cfg, drive, choice, sol.in_map())
     n_used = int((choice >= 0).sum())
     fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))

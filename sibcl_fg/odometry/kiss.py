@@ -32,6 +32,14 @@ class KissConfig:
     deskew: bool = True
     max_points_per_voxel: int = 20
     max_threads: int = 0  # 0 = all cores
+    # seed KISS-ICP's constant-velocity model (deskew and prediction of the first scans) with
+    # the first frame's OXTS velocity and yaw rate, where the drive has OXTS; otherwise it
+    # starts at rest, and a drive that starts moving loses its first steps (and degrees of
+    # yaw where the scene has little structure)
+    seed_from_oxts: bool = False
+    # m, points lower than this in the velodyne frame are dropped before registration (null:
+    # none): on flat open ground the scan's rings move with the sensor and pull ICP to rest
+    min_z_m: float | None = None
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import ConfigError, check_range
@@ -44,8 +52,48 @@ class KissConfig:
                 f"got {self.min_range_m!r}"
             )
         check_range("voxel_size_m", self.voxel_size_m, gt=0, none_ok=True)
+        check_range("min_z_m", self.min_z_m, ge=-1000, le=1000, none_ok=True)
         check_range("max_points_per_voxel", self.max_points_per_voxel, ge=1)
         check_range("max_threads", self.max_threads, ge=0, le=MAX_THREADS)
+
+
+SWEEP_S = 0.1
+"""s: the frame interval KISS-ICP's constant-velocity model is per (a 10 Hz velodyne)."""
+
+OXTS_VF, OXTS_VL, OXTS_VU, OXTS_WU = 8, 9, 10, 22
+"""Indices of the forward, leftward, upward velocity (m/s) and the yaw rate (rad/s) in a
+KITTI OXTS packet."""
+
+
+def oxts_motion_velo(oxts: np.ndarray, T_velo2imu: np.ndarray, dt_s: float = SWEEP_S) -> np.ndarray:
+    """The velodyne's motion (4, 4) over ``dt_s`` at the OXTS packet's velocity and yaw rate,
+    in the velodyne frame of the earlier pose (KISS-ICP's ``last_delta``): the IMU moves by
+    ``D_imu = [Rz(wu dt) | (vf, vl, vu) dt]`` (roll and pitch neglected) and the velodyne by
+    ``T_velo2imu^-1 D_imu T_velo2imu``."""
+    o = np.asarray(oxts, np.float64)
+    yaw = o[OXTS_WU] * dt_s
+    c, s = np.cos(yaw), np.sin(yaw)
+    D = np.eye(4)
+    D[:2, :2] = [[c, -s], [s, c]]
+    D[:3, 3] = o[[OXTS_VF, OXTS_VL, OXTS_VU]] * dt_s
+    T = np.asarray(T_velo2imu, np.float64)
+    out = np.linalg.inv(T) @ D @ T
+    # a calibration's rotation is orthonormal only to its printed digits; KISS-ICP (Sophus)
+    # aborts on a rotation that is not orthonormal to ~1e-10: project onto SO(3)
+    U, _, Vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
+def drop_low_points(
+    points_xyz: np.ndarray, time_frac: np.ndarray, min_z_m: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The points (and their sweep times) at or above ``min_z_m`` in the velodyne frame (all
+    of them when None), contiguous as KISS-ICP wants them."""
+    if min_z_m is None:
+        return points_xyz, time_frac
+    keep = points_xyz[:, 2] >= min_z_m
+    return np.ascontiguousarray(points_xyz[keep]), np.ascontiguousarray(time_frac[keep])
 
 
 def _R_level(roll_pitch: np.ndarray) -> np.ndarray:
@@ -117,11 +165,25 @@ class KissOdometry:
         kcfg.mapping.max_points_per_voxel = self.cfg.max_points_per_voxel
         kcfg.registration.max_num_threads = self.cfg.max_threads
         self._icp = KissICP(kcfg)
+        self.n_registered = 0
+
+    def seed_motion(self, T_delta_velo: np.ndarray) -> None:
+        """Start the constant-velocity model at ``T_delta_velo`` (4, 4, the velodyne's motion
+        per frame, e.g. :func:`oxts_motion_velo`) instead of at rest; before the first scan
+        only (later the model is KISS-ICP's own)."""
+        if self.n_registered:
+            raise RuntimeError("seed_motion: scans were registered already")
+        T = np.asarray(T_delta_velo, np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"seed_motion: expected a finite (4, 4) motion, got {T.shape}")
+        self._icp.last_delta = T.copy()
 
     def register(self, points_xyz: np.ndarray, time_frac: np.ndarray | None = None) -> np.ndarray:
         """Register one scan (N, 3) in the velodyne frame; return its pose T_velo2odom (4, 4)."""
         pts = np.ascontiguousarray(points_xyz[:, :3], dtype=np.float64)
         if time_frac is None:
             time_frac = kitti_time_frac(pts)
+        pts, time_frac = drop_low_points(pts, np.asarray(time_frac), self.cfg.min_z_m)
         self._icp.register_frame(pts, np.ascontiguousarray(time_frac, dtype=np.float64))
+        self.n_registered += 1
         return self._icp.last_pose.copy()

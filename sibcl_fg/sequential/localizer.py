@@ -45,7 +45,7 @@ from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_b
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
-from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
+from sibcl_fg.odometry.kiss import KissOdometry, oxts_motion_velo, planar_deltas
 
 from . import progress as P
 from .config import SmoothConfig
@@ -281,7 +281,7 @@ class SequentialLocalizer:
         if self.kiss is None:
             return None
         t0 = time.perf_counter()
-        T = self.kiss.register(fr.points[:, :3], fr.time_frac)
+        T = self._register(fr)
         delta = None
         if self.odo.T is not None and self.state.prev_ok:
             poses, rp = np.stack([self.odo.T, T]), np.stack([self.odo.roll_pitch, rec.roll_pitch])
@@ -290,6 +290,16 @@ class SequentialLocalizer:
         self.state.prev_ok = True
         self.state.timing["odometry_s"] += time.perf_counter() - t0
         return delta
+
+    def _register(self, fr: SequenceFrame) -> np.ndarray:
+        """KISS-ICP's pose of the frame's scan; the first scan starts the constant-velocity
+        model at the frame's OXTS velocity (``kiss.seed_from_oxts``)."""
+        assert self.kiss is not None
+        if self.kiss.n_registered == 0 and self.cfg.kiss.seed_from_oxts and fr.oxts is not None:
+            motion = oxts_motion_velo(fr.oxts, self.drive.calib.T_velo2imu)
+            if np.isfinite(motion).all():
+                self.kiss.seed_motion(motion)
+        return self.kiss.register(fr.points[:, :3], fr.time_frac)
 
     def _prior(self, rec: FrameRecord, delta: np.ndarray | None) -> None:
         """Where the refinement starts: the paper's sampled prior box (frame 0, every frame
@@ -378,7 +388,9 @@ class SequentialLocalizer:
             return
         t0 = time.perf_counter()
         d = np.stack([np.full(3, np.nan) if x is None else x for x in self.state.deltas])
-        use = np.array([r.status == "used" for r in records])
+        # every fix the online pass weighed, gated ones too: the batch judges them afresh
+        # (robust kernels, two starts, the fallback), the online gate's choices do not bind it
+        use = np.array([r.status in ("used", "gate") for r in records])
         fix, fix_cov, alternatives = candidates(records)
         res = solve_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
                           np.asarray(self.state.dts), fix, fix_cov, use, initial=self.online,
@@ -453,8 +465,7 @@ class SequentialLocalizer:
         if self.kiss is not None:
             t0 = time.perf_counter()
             fr = self.drive.seq.load(rec.index)
-            self.odo = _Odometry(self.kiss.register(fr.points[:, :3], fr.time_frac),
-                                 rec.roll_pitch)  # fmt: skip
+            self.odo = _Odometry(self._register(fr), rec.roll_pitch)
             s.timing["odometry_s"] += time.perf_counter() - t0
         if not self.mode.fuse:
             return

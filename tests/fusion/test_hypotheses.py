@@ -178,3 +178,34 @@ def test_jumps_are_found_on_drift_and_noise():
     frames, steps = find_jumps(cfg, r, np.zeros((n, 2)), np.ones(n, bool))
     assert len(frames) == 2 and abs(frames[0] - 200) <= 4 and abs(frames[1] - 320) <= 4
     np.testing.assert_allclose(steps, [[1.5, -1.5], [-1.5, 1.5]], atol=0.4)
+
+
+def test_batch_recovers_from_an_online_start_locked_onto_wrong_fixes():
+    """The suburb failure: the prior and the first 40 fixes agree on a place 6 m off and the
+    online pass locked onto it (its estimate is the batch's start); the right fixes that
+    follow disagree with that start by ~17 sigma. The batch, given every fix, finds the
+    drive they and the odometry agree on; the start aligned to the fixes is near it."""
+    from sibcl_fg.fusion.batch import fix_aligned_start
+
+    rng, T_gt, odom, fix, cov = _drive(7)
+    cfg = FusionConfig()
+    dt = np.full(N - 1, DT_S)
+    shift = np.array([5.0, 3.0])
+    prior = T_gt[0].copy()
+    prior[:2] += shift
+    wrong = fix.copy()
+    wrong[:40, :2] += shift
+    online = dead_reckon(prior, odom)  # locked: the shifted drive
+    use = np.ones(N, bool)
+    start = fix_aligned_start(dead_reckon(prior, odom), wrong, use)
+    assert np.median(position_errors_m(start, T_gt)) < 1.0
+    assert np.median(position_errors_m(online, T_gt)) > 4.0
+    res = solve_batch(cfg, prior, PRIOR_COV, odom, dt, wrong, cov, use, initial=online)
+    assert np.median(position_errors_m(res.poses, T_gt)) < 0.3
+    assert not res.fallback and res.inlier[40:].mean() > 0.9
+    # too few fixes to align: the given start alone, no error
+    few = np.zeros(N, bool)
+    few[[10, 20]] = True
+    assert fix_aligned_start(online, wrong, few) is None
+    res = solve_batch(cfg, prior, PRIOR_COV, odom, dt, wrong, cov, few, initial=online)
+    assert np.isfinite(res.poses).all()

@@ -47,3 +47,65 @@ def test_planar_deltas_bad_shapes() -> None:
     with pytest.raises(ValueError, match="roll_pitch"):
         planar_deltas(np.stack([np.eye(4)] * 3), np.eye(4), np.zeros((2, 2)))
     assert planar_deltas(np.eye(4)[None], np.eye(4)).shape == (0, 3)
+
+
+def test_oxts_motion_velo_moves_the_velodyne_as_the_imu_moves() -> None:
+    """The seed of the constant-velocity model: an IMU moving at vf = 10 m/s while turning at
+    0.5 rad/s moves a velodyne mounted 1 m ahead of it, rotated 90 deg about z, by the
+    conjugated motion; the rotation is orthonormal even from a calibration that is not."""
+    from sibcl_fg.odometry.kiss import OXTS_VF, OXTS_WU, oxts_motion_velo
+
+    oxts = np.zeros(30)
+    oxts[OXTS_VF], oxts[OXTS_WU] = 10.0, 0.5
+    T_velo2imu = np.eye(4)
+    T_velo2imu[:3, :3] = euler_zyx_to_R(0.0, 0.0, np.pi / 2)
+    T_velo2imu[0, 3] = 1.0
+    D = oxts_motion_velo(oxts, T_velo2imu, dt_s=0.1)
+    # the same motion composed by hand: IMU pose after 0.1 s, then back into the velodyne
+    D_imu = np.eye(4)
+    D_imu[:3, :3] = euler_zyx_to_R(0.0, 0.0, 0.05)
+    D_imu[0, 3] = 1.0
+    want = np.linalg.inv(T_velo2imu) @ D_imu @ T_velo2imu
+    np.testing.assert_allclose(D, want, atol=1e-12)
+    assert np.linalg.norm(D[:3, 3]) == pytest.approx(np.linalg.norm(want[:3, 3]))
+    sloppy = T_velo2imu.copy()
+    sloppy[:3, :3] += 1e-6  # printed digits of a calibration file
+    R = oxts_motion_velo(oxts, sloppy)[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+
+
+def test_seed_motion_starts_the_model_and_min_z_drops_low_points() -> None:
+    from sibcl_fg.config import ConfigError
+    from sibcl_fg.odometry.kiss import KissConfig, KissOdometry
+
+    rng = np.random.default_rng(0)
+    # a box room 20 x 20 x 4 m around the sensor: walls and a floor 1.7 m below it
+    n = 4000
+    wall = rng.uniform(-10, 10, (n, 3))
+    side = rng.integers(0, 4, n)
+    wall[side == 0, 0], wall[side == 1, 0] = 10.0, -10.0
+    wall[side == 2, 1], wall[side == 3, 1] = 10.0, -10.0
+    wall[:, 2] = rng.uniform(-1.7, 2.3, n)
+    floor = np.c_[rng.uniform(-10, 10, (n, 2)), np.full(n, -1.7)]
+    scan = np.r_[wall, floor]
+    odo = KissOdometry(KissConfig(max_threads=1, min_z_m=-1.0, deskew=False))
+    seed = np.eye(4)
+    seed[0, 3] = 0.5
+    odo.seed_motion(seed)
+    T0 = odo.register(scan, np.zeros(len(scan)))
+    # the first scan's pose is the seeded prediction (nothing to align to yet)
+    assert T0[0, 3] == pytest.approx(0.5, abs=1e-9)
+    with pytest.raises(RuntimeError, match="registered already"):
+        odo.seed_motion(seed)
+    with pytest.raises(ValueError, match="finite"):
+        KissOdometry(KissConfig(max_threads=1)).seed_motion(np.full((4, 4), np.nan))
+    with pytest.raises(ConfigError, match="min_z_m"):
+        KissConfig(min_z_m=float("inf"))
+    from sibcl_fg.odometry.kiss import drop_low_points
+
+    t = np.linspace(0, 1, len(scan))
+    kept, t_kept = drop_low_points(scan, t, -1.0)
+    assert len(kept) == len(t_kept) and kept[:, 2].min() >= -1.0
+    assert not np.any(kept[:, 2] == -1.7) and len(kept) > 0.5 * n  # the floor is gone
+    np.testing.assert_array_equal(t_kept, t[scan[:, 2] >= -1.0])
+    assert drop_low_points(scan, t, None)[0] is scan
