@@ -253,6 +253,9 @@ FIX_ALIGN_RADIUS_M = 3.0
 """m: a fix within this distance of the moved dead reckoning counts for its alignment."""
 FIX_ALIGN_HYPOTHESES = 200
 """At most this many fixes (evenly spread) are tried as the anchor of the alignment."""
+SECOND_START_BELOW_AGREEING = 0.9
+"""The batch tries the start aligned to the fixes when fewer than this share of the chosen
+fixes agree with the result from the given start (``fallback.inlier_chi2``)."""
 
 
 def fix_aligned_start(
@@ -331,7 +334,12 @@ def solve_batch(
                      use_fix, initial, alternatives)  # fmt: skip
     n = len(drive.start)
     sol, choice, rounds, graph = _solve_from(cfg, drive, drive.start)
-    aligned = fix_aligned_start(drive.dead, drive.cand_pose[:, 0], drive.valid[:, 0])
+    # the second start only where the first result leaves many fixes disagreeing with it
+    agree = _agreeing(cfg, drive, choice, sol.in_map())
+    n_chosen = int((choice >= 0).sum())
+    aligned = None
+    if n_chosen and agree.sum() < SECOND_START_BELOW_AGREEING * n_chosen:
+        aligned = fix_aligned_start(drive.dead, drive.cand_pose[:, 0], drive.valid[:, 0])
     if aligned is not None:
         other = _solve_from(cfg, drive, aligned)
         err, err_other = graph.error(sol.values), other[3].error(other[0].values)
