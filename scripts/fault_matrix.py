@@ -2397,6 +2397,7 @@ SWEEP_NEGATIVE_OK = {"train:seed", "init.seed", "evaluate:init-seed", "quality_c
 """Keys that take a negative value (seeds reduced modulo 2**32, coefficients)."""
 SWEEP_ZERO_OK = {
     "seed",
+    "confirm_first",
     "min_z_m",
     "contrast_weight",
     "contrast_min_sep_px",
@@ -2493,6 +2494,7 @@ SWEEP_HUGE_BAD = {
     "contrast_points",
     "fix_search_min_m",
     "min_z_m",
+    "confirm_first",
 }
 """Keys where 1e12 must be refused: memory or time blow up, or it is out of the key's domain
 (a probability, a zoom level, a yaw half-width over 180 deg, a prior offset over 1 km), or it

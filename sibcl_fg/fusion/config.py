@@ -53,11 +53,16 @@ class FixConfig:
     # fixes whose quality score (the search's probability mass around its peak, in [0, 1])
     # is lower are rejected before the gate (0 = all kept)
     min_quality: float = 0.0
+    # the first fix of a drive anchors the loop only when this many earlier frames' fixes,
+    # carried by the odometry, agree with it (hypotheses.relocalize_radius_m / _yaw_deg);
+    # until then fixes are held back as "unconfirmed" (0 = the first fix is used as it comes)
+    confirm_first: int = 0
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
 
         check_range("min_quality", self.min_quality, ge=0, le=1)
+        check_range("confirm_first", self.confirm_first, ge=0, le=1000)
         check_range("cov_scale", self.cov_scale, gt=0)
         check_range("min_sigma_m", self.min_sigma_m, gt=0)
         check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)

@@ -107,6 +107,7 @@ class OnlineSmoother:
         self._relocalize = False
         # the gated frames of the current run: (pose from the odometry then, candidates (M, 3))
         self._gated: list[tuple[np.ndarray, np.ndarray]] = []
+        self._confirmed = False  # a fix was used (fix.confirm_first)
         self._decisions: list[FixDecision] = []
 
     # ---- properties ---------------------------------------------------------------------
@@ -247,6 +248,14 @@ class OnlineSmoother:
         if not math.isfinite(m2[best]):
             return FixDecision(False, "non_finite", math.nan), None, None
         T_fix, C_fix = cands[best]
+        if fcfg.confirm_first > 0 and not self._confirmed:
+            chosen = self._consensus(cands, fcfg.confirm_first)
+            if chosen is None:
+                self._remember_gated(cands)
+                return FixDecision(False, "unconfirmed", float(m2[best])), None, None
+            self._confirmed = True
+            self._gated.clear()
+            return FixDecision(True, "used", float(m2[chosen]), chosen), *cands[chosen]
         gating = position_sigma_m(self._pred_cov_world) <= fcfg.gate_max_sigma_m
         if not gating or m2[best] <= fcfg.gate_chi2:
             self._relocalize = False
@@ -272,12 +281,17 @@ class OnlineSmoother:
         self._gated.append((self._pred_pose.copy(), poses))
         del self._gated[: -self.cfg.hypotheses.relocalize_window]
 
-    def _consensus(self, cands: list[tuple[np.ndarray, np.ndarray] | None]) -> int | None:
+    def _consensus(
+        self, cands: list[tuple[np.ndarray, np.ndarray] | None], min_support: int | None = None
+    ) -> int | None:
         """Index of the candidate that the most remembered gated fixes agree with (carried to
-        this frame by the odometry between them), or None below ``relocalize_min_support``."""
+        this frame by the odometry between them), or None below ``min_support`` (default
+        ``relocalize_min_support``)."""
         hcfg = self.cfg.hypotheses
+        if min_support is None:
+            min_support = hcfg.relocalize_min_support
         if not self._gated:
-            return None if hcfg.relocalize_min_support > 0 else 0
+            return None if min_support > 0 else 0
         carried = []  # every remembered candidate carried to this frame: (M, 3)
         for T_then, poses in self._gated:
             rel = between(T_then, self._pred_pose)
@@ -294,7 +308,7 @@ class OnlineSmoother:
             )
             support[i] = len(np.unique(frame_of[near]))  # frames, not candidates
         best = int(np.argmax(support))
-        return best if support[best] >= hcfg.relocalize_min_support else None
+        return best if support[best] >= min_support else None
 
     def correct(
         self,

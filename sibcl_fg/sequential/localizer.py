@@ -390,7 +390,7 @@ class SequentialLocalizer:
         d = np.stack([np.full(3, np.nan) if x is None else x for x in self.state.deltas])
         # every fix the online pass weighed, gated ones too: the batch judges them afresh
         # (robust kernels, two starts, the fallback), the online gate's choices do not bind it
-        use = np.array([r.status in ("used", "gate") for r in records])
+        use = np.array([r.status in ("used", "gate", "unconfirmed") for r in records])
         fix, fix_cov, alternatives = candidates(records)
         res = solve_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
                           np.asarray(self.state.dts), fix, fix_cov, use, initial=self.online,

@@ -209,3 +209,25 @@ def test_batch_recovers_from_an_online_start_locked_onto_wrong_fixes():
     assert fix_aligned_start(online, wrong, few) is None
     res = solve_batch(cfg, prior, PRIOR_COV, odom, dt, wrong, cov, few, initial=online)
     assert np.isfinite(res.poses).all()
+
+
+def test_the_first_fix_waits_for_agreeing_fixes():
+    """fix.confirm_first: a wild first fix (9 m and 25 deg off, confident) anchors the loop
+    without it; with 3 it is held back as unconfirmed, the right fixes that follow confirm
+    each other, and the drive starts from them."""
+    rng, T_gt, odom, fix, cov = _drive(8)
+    prior_cov = np.diag([30.0, 30.0, math.radians(17.0) ** 2])  # the paper's prior box
+    wild = fix.copy()
+    wild[0] += np.array([9.0, 0.0, math.radians(25.0)])
+    failed = np.zeros(N, bool)
+    dt = np.full(N - 1, DT_S)
+    plain = smooth_online(FusionConfig(), T_gt[0], prior_cov, odom, dt, wild, cov, failed)
+    cfg = from_dict(FusionConfig, {"fix": {"confirm_first": 3}})
+    est, _, dec = smooth_online(cfg, T_gt[0], prior_cov, odom, dt, wild, cov, failed)
+    assert [d.reason for d in dec[:4]] == ["unconfirmed"] * 4 and dec[4].used
+    assert plain[2][0].used  # without confirmation the wild fix is taken
+    e_plain = position_errors_m(plain[0][:40], T_gt[:40])
+    e_conf = position_errors_m(est[5:40], T_gt[5:40])
+    assert np.median(e_conf) < 0.5 and np.median(e_plain) > np.median(e_conf)
+    with pytest.raises(ConfigError, match="confirm_first"):
+        from_dict(FusionConfig, {"fix": {"confirm_first": -1}})
