@@ -46,6 +46,10 @@ model:
   beta_low: 10.0
   beta_high: 50.0
   loss_clamp: 50.0
+  contrast_weight: 0.5
+  contrast_points: 256
+  contrast_tau: 0.1
+  contrast_min_sep_px: 1.0
 data:
   dataset: kitti
   root: data/train_all
@@ -75,7 +79,7 @@ data:
       sat_rotation_deg: 180.0
   val_crop_jitter_m: 0.0
 optim:
-  lr: 0.0001
+  lr: 3.0e-05
   betas:
   - 0.9
   - 0.999
