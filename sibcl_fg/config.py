@@ -15,6 +15,7 @@ import logging
 import math
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -191,6 +192,35 @@ def check_nested_range(cfg: Any, key: str, prefix: str = "", **bounds: Any) -> N
         else:
             return
     check_range(f"{prefix}.{key}" if prefix else key, node, **bounds)
+
+
+def flat_dict(data: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as one level of dotted keys (tuples as lists, so that a config and its
+    YAML / JSON round trip compare equal)."""
+    if isinstance(data, Mapping):
+        out: dict[str, Any] = {}
+        for key, value in data.items():
+            out.update(flat_dict(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return {prefix: list(data) if isinstance(data, tuple) else data}
+
+
+def changed_keys(
+    saved: Any, given: Any, ignore: tuple[str, ...] = (), defaults: Any = None
+) -> list[tuple[str, Any, Any]]:
+    """``(dotted key, saved value, given value)`` for every key whose value differs between two
+    plain configs, sorted; a key is skipped when it or its first part is in ``ignore``; a key
+    ``saved`` lacks (a config of an older version) takes its value in ``defaults`` (else
+    None)."""
+    a, b, d = flat_dict(saved), flat_dict(given), flat_dict(defaults or {})
+    out = []
+    for key in sorted(set(a) | set(b)):
+        if key in ignore or key.split(".")[0] in ignore:
+            continue
+        was, now = a.get(key, d.get(key)), b.get(key)
+        if was != now:
+            out.append((key, was, now))
+    return out
 
 
 def to_dict(cfg: Any) -> Any:

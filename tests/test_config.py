@@ -101,3 +101,17 @@ def test_save_round_trip(tmp_path):
     assert loaded == to_dict(cfg)
     assert from_dict(Outer, loaded) == cfg
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_changed_keys_flattens_ignores_and_fills_from_defaults() -> None:
+    from sibcl_fg.config import changed_keys, flat_dict
+
+    assert flat_dict({"a": {"b": (1, 2)}, "c": 3}) == {"a.b": [1, 2], "c": 3}
+    saved = {"model": {"lr": 1e-3, "sizes": [4, 8]}, "epochs": 5}
+    given = {"model": {"lr": 3e-4, "sizes": (4, 8), "new": 0}, "epochs": 9}
+    assert changed_keys(saved, given) == [("epochs", 5, 9), ("model.lr", 1e-3, 3e-4),
+                                          ("model.new", None, 0)]  # fmt: skip
+    assert changed_keys(saved, given, ignore=("epochs", "model.new")) == [("model.lr", 1e-3, 3e-4)]
+    assert changed_keys(saved, given, ("epochs",), defaults={"model": {"new": 0}}) == [
+        ("model.lr", 1e-3, 3e-4)
+    ]

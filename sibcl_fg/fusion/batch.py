@@ -334,21 +334,17 @@ def solve_batch(
                      use_fix, initial, alternatives)  # fmt: skip
     n = len(drive.start)
     sol, choice, rounds, graph = _solve_from(cfg, drive, drive.start)
-    # the second start only where the first result leaves many fixes disagreeing with it
-    agree = _agreeing(cfg, drive, choice, sol.in_map())
-    n_chosen = int((choice >= 0).sum())
-    aligned = None
-    if n_chosen and agree.sum() < SECOND_START_BELOW_AGREEING * n_chosen:
-        aligned = fix_aligned_start(drive.dead, drive.cand_pose[:, 0], drive.valid[:, 0])
-    if aligned is not None:
-        other = _solve_from(cfg, drive, aligned)
-        err, err_other = graph.error(sol.values), other[3].error(other[0].values)
-        if err_other < err:
-            log.info("batch: the start aligned to the fixes gives a lower error (%.1f < %.1f)",
-                     err_other, err)  # fmt: skip
-            sol, choice, rounds, graph = other
     inlier = _agreeing(cfg, drive, choice, sol.in_map())
     n_used = int((choice >= 0).sum())
+    # the second start only where the first result leaves many fixes disagreeing with it
+    if n_used and inlier.sum() < SECOND_START_BELOW_AGREEING * n_used:
+        aligned = fix_aligned_start(drive.dead, drive.cand_pose[:, 0], drive.valid[:, 0])
+        other = None if aligned is None else _solve_from(cfg, drive, aligned)
+        if other is not None and other[3].error(other[0].values) < graph.error(sol.values):
+            log.info("batch: the start aligned to the fixes gives the lower error")
+            sol, choice, rounds, graph = other
+            inlier = _agreeing(cfg, drive, choice, sol.in_map())
+            n_used = int((choice >= 0).sum())
     fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))
     if fallback:
         log.warning("batch: only %d of %d fixes agree with the result: odometry only",

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.config import to_dict
+from sibcl_fg.config import changed_keys, to_dict
 from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.io import atomic_write_file
 
@@ -147,22 +147,11 @@ def load_progress(path: str | Path) -> Progress:
     )
 
 
-def _flatten(data: Any, prefix: str = "") -> dict[str, Any]:
-    if not isinstance(data, dict):
-        return {prefix: data}
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
-    return out
-
-
 def config_differences(
     saved: dict[str, Any], given: dict[str, Any], ignore: tuple[str, ...] = IGNORED_KEYS
 ) -> list[str]:
     """``"key (saved -> given)"`` for every dotted key whose value differs, outside ``ignore``."""
-    a, b = _flatten(saved), _flatten(given)
-    keys = sorted(k for k in set(a) | set(b) if k not in ignore and a.get(k) != b.get(k))
-    return [f"{k} ({a.get(k)!r} -> {b.get(k)!r})" for k in keys]
+    return [f"{k} ({was!r} -> {now!r})" for k, was, now in changed_keys(saved, given, ignore)]
 
 
 def check_same_config(path: str | Path, saved: dict[str, Any], given: dict[str, Any]) -> None:

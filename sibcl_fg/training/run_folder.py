@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from sibcl_fg.config import changed_keys
 from sibcl_fg.errors import OutputError
 from sibcl_fg.io import atomic_write_text
 
@@ -42,17 +43,6 @@ RESUME_FREE_KEYS = (
 the step budget and settings that change neither the model nor the training's arithmetic."""
 
 
-def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(node, dict):
-        out: dict[str, Any] = {}
-        for k, v in node.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    if isinstance(node, tuple):
-        node = list(node)
-    return {prefix[:-1]: node}
-
-
 def resume_config_changes(
     old: dict[str, Any] | None, new: dict[str, Any], defaults: dict[str, Any] | None = None
 ) -> list[str]:
@@ -62,13 +52,8 @@ def resume_config_changes(
     checkpoint does not know (added by a later version) counts as its value in ``defaults``."""
     if old is None:
         return []
-    a, b, d = _flat(old), _flat(new), _flat(defaults or {})
-    changes = []
-    for key in sorted(set(a) | set(b)):
-        was, now = a.get(key, d.get(key, "<absent>")), b.get(key, "<absent>")
-        if key.split(".")[0] not in RESUME_FREE_KEYS and was != now:
-            changes.append(f"{key}: {was!r} -> {now!r}")
-    return changes
+    return [f"{k}: {was!r} -> {now!r}"
+            for k, was, now in changed_keys(old, new, RESUME_FREE_KEYS, defaults)]  # fmt: skip
 
 
 def truncate_log(path: Path, step: int) -> None:
