@@ -64,6 +64,7 @@ def never_worse(results: list[dict], tol: float = 0.05) -> list[dict]:
             "ratio_to_better_input": med["offline"] / best if best > 0 else None,
             "never_worse": med["offline"] <= (1 + tol) * best,
             "fallback_to_odometry": (off.get("batch") or {}).get("fallback_to_odometry"),
+            "referee": (off.get("batch") or {}).get("referee"),
         })  # fmt: skip
     return rows
 

@@ -2443,6 +2443,9 @@ SWEEP_ZERO_OK = {
     "start",
     "fix_outlier_fraction",
     "checkpoint_every_frames",
+    "anchor_every_frames",
+    "anchor_relocalize_after",
+    "referee_keep_share",
     "frame_figures",
 }
 """Keys where 0 means something (no jitter, no clipping, all cores, never, the first ...)."""
@@ -2474,6 +2477,10 @@ SWEEP_HUGE_BAD = {
     "num_workers",
     "kiss.max_threads",
     "fallback.min_inlier_fraction",
+    "referee_keep_share",
+    "anchor_relocalize_after",
+    "anchor_agree_m",
+    "anchor_agree_deg",
     "fix_outlier_fraction",
     "sat_zoom",
     "sat_scale",

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from sibcl_fg.config import load_config
+from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.eval.frames_csv import read_frames_csv
 from sibcl_fg.fusion import FusionConfig
 from sibcl_fg.fusion.noise import odom_step_covariance
@@ -72,8 +73,12 @@ def main() -> None:
     a = ap.parse_args()
     runs = [x for x in a.runs if "=" not in x]
     over = [x for x in a.runs if "=" in x]
-    cfg = load_config(FusionConfig, None, over)
-    print(json.dumps([report(Path(r), cfg) for r in runs], indent=1))
+    try:
+        cfg = load_config(FusionConfig, None, over)
+        rows = [report(Path(r), cfg) for r in runs]
+    except (ConfigError, DataError) as err:  # one line, no traceback
+        raise SystemExit(f"odometry_nees: {err}") from None
+    print(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

@@ -310,3 +310,75 @@ def test_batch_candidates_put_the_online_choice_first() -> None:
     assert cov[1][0, 0] == 2.0 and alt[1][1, 1, 0, 0] == 1.0
     assert np.isnan(alt[0][0]).all() and np.isnan(alt[0][2, 1]).all()
     assert candidates([rec(0, 0, 0)])[2] is None
+
+
+def test_anchor_fixes_are_the_single_frame_fixes_and_reach_the_batch(
+    synth_root: Path, tmp_path: Path
+) -> None:
+    """anchor_every_frames=2: frames 0, 2, 4 get an anchor fix, from the frame's own coarse
+    prior, blind to the loop: the very fix mode single gives that frame; the batch reports
+    them."""
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+
+    model = _tiny_model()
+    single = read_frames_csv(_run(synth_root, tmp_path / "single", model) / "frames.csv")
+    loc = SequentialLocalizer(_cfg(synth_root, "offline", "anchor_every_frames=2"), model=model)
+    s = loc.run(tmp_path / "off")
+    anchor = np.stack([r.anchor for r in loc.state.records])
+    has = np.isfinite(anchor).all(1)
+    fixed = np.isfinite(single["fix_east_m"])
+    assert list(np.flatnonzero(has)) == [k for k in (0, 2, 4) if fixed[k]] and has.any()
+    np.testing.assert_allclose(anchor[has, 0], single["fix_east_m"][has], atol=1e-3)
+    np.testing.assert_allclose(anchor[has, 1], single["fix_north_m"][has], atol=1e-3)
+    assert s["batch"]["n_anchors"] <= int(has.sum())
+    assert s["batch"]["referee"] in ("off", "loop", "anchors")
+    # without anchors: none computed, no referee
+    s0 = smooth(_cfg(synth_root, "offline", "anchor_every_frames=0"), tmp_path / "plain",
+                model=model)  # fmt: skip
+    assert s0["batch"]["n_anchors"] == 0 and s0["batch"]["referee"] == "off"
+    assert "anchors" not in s0 and s["anchors"]["every_frames"] == 2
+
+
+def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
+    """The online loop locked onto a drive moved 15 deg / 7 m: the third anchor in a row that
+    disagrees with it (and with the same correction as the two before) restarts the online
+    smoother at that anchor; one disagreeing anchor does nothing."""
+    import math
+
+    from sibcl_fg.fusion.se2 import compose
+    from sibcl_fg.fusion.simulate import curvy_path
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+    from sibcl_fg.sequential.records import FrameRecord
+
+    T_gt = curvy_path(60, 0.1, speed_mps=8.0, seed=5)
+    wrong = compose(np.broadcast_to([7.0, 0.0, math.radians(15.0)], T_gt.shape), T_gt)
+    loc = SequentialLocalizer.__new__(SequentialLocalizer)
+    loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=10)
+    loc.state = P.Progress({})
+    loc.smoother = "the online smoother"
+    restarted = []
+    for k in range(60):
+        r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
+        r.prior, r.prior_cov = wrong[k].copy(), np.diag([0.25, 0.25, 1e-4])
+        if k % 10 == 0 and k > 0:
+            r.anchor, r.anchor_cov = T_gt[k] + [0.2, -0.1, 0.0], np.diag([0.3, 0.3, 1e-4])
+        loc._judge_anchor(r)
+        if r.relocalized:
+            restarted.append(k)
+            np.testing.assert_allclose(r.prior, r.anchor)
+            assert loc.smoother is None
+            loc.smoother = "restarted"
+        loc.state.records.append(r)
+    # anchors at 10, 20, 30 refute (restart at 30); after it the count starts afresh: 40, 50
+    # are judged against the old (still wrong) priors of this stub, and need a third
+    assert restarted == [30]
+    assert np.isfinite(loc.state.records[10].anchor_m2)
+    assert loc.state.records[10].anchor_m2 > loc.cfg.fusion.fix.gate_chi2
+    loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=10, anchor_relocalize_after=0)
+    r = FrameRecord(60, "60", 6.0, T_gt[-1], np.zeros(2), 0.0)
+    r.prior, r.prior_cov = wrong[-1].copy(), np.diag([0.25, 0.25, 1e-4])
+    r.anchor, r.anchor_cov = T_gt[-1].copy(), np.diag([0.3, 0.3, 1e-4])
+    loc._judge_anchor(r)
+    assert not r.relocalized and np.isfinite(r.anchor_m2)

@@ -13,6 +13,13 @@ fixes and gated the good ones does not pin the batch to its mistake. At the end 
 checked against the result: when
 too few agree with it (``fallback``), every fix is dropped and the drive is the prior plus
 odometry, flagged in :class:`BatchResult` so that a summary can say so.
+
+Every fix of a closed loop searches around the loop's own prediction, so a loop that locked
+onto a wrong pose gets fixes that agree with it: they cannot outvote it. Anchor fixes, each
+from its frame's coarse prior and blind to the loop, are the referee (:func:`_referee`): the
+drive is also solved from the anchors and the odometry alone, and when the loop's result
+agrees with too few of the anchors that this one agrees with, the result is the anchors'
+with the loop fixes that agree with it.
 """
 
 from __future__ import annotations
@@ -63,6 +70,10 @@ class BatchResult:
     fallback: bool  # too few fixes agreed: all were dropped, the result is prior + odometry
     rounds: int  # re-assignment rounds of the alternatives that changed a choice
     map_offset: np.ndarray | None = None  # (N, 2) east, north m: the map's offset (map_bias)
+    referee: str = "off"  # off (too few anchors) | loop (kept) | anchors (the loop refuted)
+    n_anchors: int = 0  # usable anchor fixes
+    anchor_inliers: int = 0  # anchors agreeing with the result
+    anchor_inliers_of_loop: int = 0  # anchors agreeing with the loop fixes' result
 
     @property
     def n_fixes(self) -> int:
@@ -83,6 +94,9 @@ class _Drive:
     step_m: np.ndarray  # (N-1,) distance travelled in each odometry step
     jumps: np.ndarray  # frames where the map offset may jump (map_bias)
     offset0: np.ndarray | None  # (N, 2) the map offsets the jumps give (map_bias)
+    anchor_pose: np.ndarray  # (N, 3) anchor fixes (NaN: none)
+    anchor_cov: np.ndarray  # (N, 3, 3) their floored world covariances
+    anchor_valid: np.ndarray  # (N,) usable anchors
 
 
 def _odometry_factors(cfg: FusionConfig, deltas: np.ndarray, dt_s: np.ndarray) -> tuple:
@@ -121,8 +135,11 @@ def _candidates(
     return poses, np.where(valid[..., None, None], C, np.eye(3)), valid
 
 
-def _graph(cfg: FusionConfig, drive: _Drive, choice: np.ndarray) -> gtsam.NonlinearFactorGraph:
-    """Prior, odometry and the chosen fix of every frame (``choice`` -1: none)."""
+def _graph(
+    cfg: FusionConfig, drive: _Drive, choice: np.ndarray, anchors: np.ndarray | None = None
+) -> gtsam.NonlinearFactorGraph:
+    """Prior, odometry, the chosen fix of every frame (``choice`` -1: none) and the anchor
+    fixes of the frames in ``anchors`` (N,) bool."""
     graph = gtsam.NonlinearFactorGraph()
     graph.add(drive.prior)
     for factor in drive.odometry:
@@ -131,8 +148,11 @@ def _graph(cfg: FusionConfig, drive: _Drive, choice: np.ndarray) -> gtsam.Nonlin
     if biased:
         for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps):
             graph.add(factor)
-    for k in np.flatnonzero(choice >= 0):
-        T, C = drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]]
+    fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]])
+             for k in np.flatnonzero(choice >= 0)]  # fmt: skip
+    if anchors is not None:
+        fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k]) for k in np.flatnonzero(anchors)]
+    for k, T, C in fixes:
         noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix)
         if biased:
             graph.add(map_bias.fix_factor(int(k), pose2(T), noise))
@@ -205,6 +225,15 @@ def _agreeing(
     return (choice >= 0) & (chosen <= cfg.fallback.inlier_chi2)
 
 
+def _anchors_agreeing(cfg: FusionConfig, drive: _Drive, poses: np.ndarray) -> np.ndarray:
+    """The usable anchors that agree with the estimate (N,) bool (``fallback.inlier_chi2``)."""
+    r = drive.anchor_pose - poses
+    r[:, 2] = wrap_rad(r[:, 2])
+    r = np.where(drive.anchor_valid[:, None], r, 0.0)
+    m2 = np.einsum("ni,ni->n", r, np.linalg.solve(drive.anchor_cov, r[..., None])[..., 0])
+    return drive.anchor_valid & (m2 <= cfg.fallback.inlier_chi2)
+
+
 def _too_few_agree(cfg: FusionConfig, n_used: int, n_inliers: int) -> bool:
     fb = cfg.fallback
     if not fb.enabled or n_used == 0:
@@ -223,6 +252,7 @@ def _prepare(
     use_fix: np.ndarray,
     initial: np.ndarray | None,
     alternatives: tuple[np.ndarray, np.ndarray] | None,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> _Drive:
     check_robust(cfg.fix)
     T_prior, C_prior, deltas, dt_s, fix_pose, fix_cov_world = check_drive(
@@ -246,7 +276,16 @@ def _prepare(
         jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_en, start[:, :2], valid.any(1))
         offset0 = map_bias.jump_offsets(n, jumps, steps)
         log.info("batch: map offset may jump at frames %s", jumps.tolist())
-    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start, dead, step_m, jumps, offset0)
+    if anchors is None:
+        a_pose, a_cov, a_valid = np.full((n, 3), np.nan), np.broadcast_to(np.eye(3), (n, 3, 3)), \
+            np.zeros(n, bool)  # fmt: skip
+    else:
+        a_pose = as_array("anchor poses", anchors[0], (n, 3))
+        a_cov = as_array("anchor covariances", anchors[1], (n, 3, 3))
+        a_pose, a_cov, a_valid = _candidates(cfg, a_pose, a_cov, np.ones(n, bool), None)
+        a_pose, a_cov, a_valid = a_pose[:, 0], a_cov[:, 0], a_valid[:, 0]
+    return _Drive(prior, odometry, cand_pose, cand_cov, valid, start, dead, step_m, jumps, offset0,
+                  a_pose, np.array(a_cov), a_valid)  # fmt: skip
 
 
 FIX_ALIGN_RADIUS_M = 3.0
@@ -306,6 +345,43 @@ def _solve_from(
     return sol, choice, rounds, graph
 
 
+REFEREE_MIN_ANCHORS = 3
+"""The anchors referee the loop's fixes from this many usable anchors on."""
+
+
+@dataclass
+class _Referee:
+    verdict: str  # off | loop | anchors
+    n_anchors: int
+    inliers_of_loop: int  # anchors agreeing with the loop fixes' result
+    solution: _Solution | None  # the anchors' own solution (None: not computed)
+    inliers: int  # anchors agreeing with it
+
+
+def _referee(cfg: FusionConfig, drive: _Drive, sol: _Solution) -> _Referee:
+    """Judge the loop fixes' result ``sol`` by the anchors: solve prior + odometry + anchors
+    (from ``sol`` and from dead reckoning moved onto the anchors, the lower error kept) and
+    refute ``sol`` when it agrees with fewer than ``fallback.referee_keep_share`` of the
+    anchors this solution agrees with."""
+    n_anchors = int(drive.anchor_valid.sum())
+    of_loop = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
+    if n_anchors < REFEREE_MIN_ANCHORS:
+        return _Referee("off", n_anchors, of_loop, None, 0)
+    none = np.full(len(drive.start), -1)
+    graph = _graph(cfg, drive, none, anchors=drive.anchor_valid)
+    best = _optimise(cfg, drive, graph, sol.poses, sol.offset)
+    aligned = fix_aligned_start(drive.dead, drive.anchor_pose, drive.anchor_valid)
+    if aligned is not None:
+        other = _optimise(cfg, drive, graph, aligned)
+        if graph.error(other.values) < graph.error(best.values):
+            best = other
+    inliers = int(_anchors_agreeing(cfg, drive, best.in_map()).sum())
+    keep = of_loop >= cfg.fallback.referee_keep_share * inliers
+    log.info("batch: the loop's result agrees with %d of %d anchors, the anchors' own with %d",
+             of_loop, n_anchors, inliers)  # fmt: skip
+    return _Referee("loop" if keep else "anchors", n_anchors, of_loop, best, inliers)
+
+
 def solve_batch(
     cfg: FusionConfig,
     prior_pose: np.ndarray,
@@ -318,6 +394,7 @@ def solve_batch(
     initial: np.ndarray | None = None,
     compute_covariance: bool = True,
     alternatives: tuple[np.ndarray, np.ndarray] | None = None,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> BatchResult:
     """Offline smoothing of a whole drive of N frames with Levenberg-Marquardt.
 
@@ -327,11 +404,13 @@ def solve_batch(
     to add (e.g. the online decisions); fixes whose floored covariance is not finite or exceeds
     ``max_sigma_m`` are left out as online. ``alternatives``: other candidates of each frame,
     poses (N, K, 3) and covariances (N, K, 3, 3) (NaN = none), chosen by alternation. LM starts
-    from ``initial`` (N, 3) or dead reckoning from the prior. Covariances come from
-    gtsam.Marginals (NaN when ``compute_covariance`` is False).
+    from ``initial`` (N, 3) or dead reckoning from the prior. ``anchors``: fixes independent
+    of the loop, poses (N, 3) and covariances (N, 3, 3) (NaN = none), the referee of the
+    fixes (module docstring). Covariances come from gtsam.Marginals (NaN when
+    ``compute_covariance`` is False).
     """
     drive = _prepare(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
-                     use_fix, initial, alternatives)  # fmt: skip
+                     use_fix, initial, alternatives, anchors)  # fmt: skip
     n = len(drive.start)
     sol, choice, rounds, graph = _solve_from(cfg, drive, drive.start)
     inlier = _agreeing(cfg, drive, choice, sol.in_map())
@@ -345,7 +424,22 @@ def solve_batch(
             sol, choice, rounds, graph = other
             inlier = _agreeing(cfg, drive, choice, sol.in_map())
             n_used = int((choice >= 0).sum())
+    ref = _referee(cfg, drive, sol)
     fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))
+    if ref.solution is not None and (ref.verdict == "anchors" or fallback):
+        # the loop refuted (or its fixes too few to trust): the anchors' drive with the loop
+        # fixes that agree with it (their nearest candidate), solved from it; the anchors then
+        # decide whether any fix is worth keeping
+        if ref.verdict == "loop":
+            ref.verdict = "anchors"
+        near = _nearest(drive, ref.solution.in_map())
+        choice = np.where(_agreeing(cfg, drive, near, ref.solution.in_map()), near, -1)
+        graph = _graph(cfg, drive, choice, anchors=drive.anchor_valid)
+        sol = _optimise(cfg, drive, graph, ref.solution.poses, ref.solution.offset)
+        inlier = _agreeing(cfg, drive, choice, sol.in_map())
+        n_used, rounds = int((choice >= 0).sum()), 0
+        agree = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
+        fallback = _too_few_agree(cfg, ref.n_anchors, agree)
     if fallback:
         log.warning("batch: only %d of %d fixes agree with the result: odometry only",
                     int(inlier.sum()), n_used)  # fmt: skip
@@ -359,7 +453,9 @@ def solve_batch(
         marginals = gtsam.Marginals(graph, sol.values)
         C_body = np.stack([marginals.marginalCovariance(X(k)) for k in range(n)])
         covs = body_to_world_cov(C_body, sol.poses[:, 2])
-    return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset)
+    n_anchor_in = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
+    return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset,
+                       ref.verdict, ref.n_anchors, n_anchor_in, ref.inliers_of_loop)  # fmt: skip
 
 
 def smooth_batch(cfg: FusionConfig, *args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:

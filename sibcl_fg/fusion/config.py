@@ -113,6 +113,9 @@ class FallbackConfig:
     min_inliers: int = 3  # fixes agreeing with the result
     min_inlier_fraction: float = 0.2  # of the fixes given to the batch
     inlier_chi2: float = 16.27  # Mahalanobis^2 of fix - smoothed pose under the fix covariance
+    # with anchor fixes (independent of the loop): the loop's result is kept while it agrees
+    # with at least this share of the anchors that the anchors' own solution agrees with
+    referee_keep_share: float = 0.7
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
@@ -120,6 +123,7 @@ class FallbackConfig:
         check_range("min_inliers", self.min_inliers, ge=0)
         check_range("min_inlier_fraction", self.min_inlier_fraction, ge=0, le=1)
         check_range("inlier_chi2", self.inlier_chi2, gt=0)
+        check_range("referee_keep_share", self.referee_keep_share, ge=0, le=1)
 
 
 @dataclass

@@ -78,6 +78,18 @@ class SmoothConfig:
     # m, smallest half window of a fix's search around the fused prior (3 sigma of its
     # covariance, up to the crop): a wide floor lets a fix refute an overconfident prior
     fix_search_min_m: float = 3.0
+    # frames between two anchor fixes (0: none; 10 costs ~10 % more fixes): a fix of the
+    # frame from its own coarse prior (the paper's box, ``sample.init``, as a GPS gives it),
+    # independent of the fused loop; the batch uses them as the referee of the loop's fixes
+    # (fusion.batch.solve_batch), the online pass to restart a refuted loop
+    anchor_every_frames: int = 10
+    # online: among the latest 2 N anchors, N that disagree with the estimate (Mahalanobis^2
+    # over fusion.fix.gate_chi2) and agree with each other (one rigid correction within
+    # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
+    # estimate, restart the online smoother at the newest anchor (N; 0: never)
+    anchor_relocalize_after: int = 3
+    anchor_agree_m: float = 3.0  # m
+    anchor_agree_deg: float = 5.0  # deg
     # frames between two saves of the progress (OUT/progress.npz) that --resume continues
     # from after a killed run (0: never saved)
     checkpoint_every_frames: int = 200
@@ -96,6 +108,10 @@ class SmoothConfig:
         check_range("checkpoint_every_frames", self.checkpoint_every_frames, ge=0)
         check_range("fix_frames", self.fix_frames, ge=1, le=50)
         check_range("fix_search_min_m", self.fix_search_min_m, gt=0, le=1000)
+        check_range("anchor_every_frames", self.anchor_every_frames, ge=0)
+        check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
+        check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
+        check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
         if self.fix_frames > 1 and not MODES[self.mode].odometry:
             raise ConfigError(
                 f"fix_frames: {self.fix_frames} frames need the odometry between them; mode "

@@ -132,11 +132,20 @@ class SatelliteFixer:
         # dyaw_rad) in the levelled frame of the newest frame: a multi-frame fix joins them
         self._history: deque[tuple[Any, np.ndarray]] = deque()
 
-    def refine(self, fr: Any, rec: FrameRecord, key: str, step: np.ndarray | None = None) -> None:
+    def refine(
+        self,
+        fr: Any,
+        rec: FrameRecord,
+        key: str,
+        step: np.ndarray | None = None,
+        history: bool = True,
+    ) -> None:
         """One SIBCL refinement of frame ``fr`` from ``rec.prior``; fills ``rec.fix``,
         ``fix_cov``, ``fix_failed``, ``fix_quality``, the alternatives and ``status``
         (``fix``, ``failed`` or ``no_coverage``). ``step``: the odometry step from the previous
-        frame (None: unknown, the earlier frames' points are dropped)."""
+        frame (None: unknown, the earlier frames' points are dropped). ``history`` False: a
+        second fix of the same frame (an anchor) from its own points only, the multi-frame
+        history untouched."""
         t0 = time.perf_counter()
         lat_p, lon_p, _ = self.frame.to_latlon(np.array([rec.prior[0], rec.prior[1]]))
         g0 = self.cache.gafe_ms
@@ -151,7 +160,7 @@ class SatelliteFixer:
         self.timing["gafe_s"] += gafe_window_s
         batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
         self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
-        points = self._points(batch, step)
+        points = self._points(batch, step) if history else None
         window = search_window(self.model, rec, crop, self.cfg.fix_search_min_m)
         pred = self.model.predict(batch, levels, window, points)
         self.timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3

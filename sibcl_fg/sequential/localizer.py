@@ -42,6 +42,7 @@ from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_off
 from sibcl_fg.data.satmap import XyzTileMap
 from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
+from sibcl_fg.fusion.anchors import anchors_refute, mahalanobis2
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
@@ -108,6 +109,10 @@ def batch_report(res: Any) -> dict[str, Any]:
         "n_inliers": int(res.inlier.sum()),
         "alternatives_used": int((res.hypothesis > 0).sum()),
         "reassignment_rounds": int(res.rounds),
+        "referee": res.referee,
+        "n_anchors": int(res.n_anchors),
+        "anchor_inliers": int(res.anchor_inliers),
+        "anchor_inliers_of_loop": int(res.anchor_inliers_of_loop),
     }
     if res.map_offset is not None:
         out["map_offset_max_m"] = float(np.hypot(*res.map_offset.T).max())
@@ -311,14 +316,19 @@ class SequentialLocalizer:
             if delta is None:
                 s.n_bridged += 1
         if not s.records or not self.mode.fuse:
-            off = sample_init_offset(self._key(rec), self.cfg.sample.init)
-            rec.prior = apply_offset(MapPose(torch.tensor(rec.gt)), *off).numpy().astype(np.float64)
+            rec.prior = self._box_prior(rec)
             return
         assert self.smoother is not None
         t0 = time.perf_counter()
         prior, cov = self.smoother.predict(delta, s.dts[-1])
         s.timing["fusion_s"] += time.perf_counter() - t0
         rec.prior, rec.prior_cov = np.asarray(prior, np.float64), np.asarray(cov, np.float64)
+
+    def _box_prior(self, rec: FrameRecord) -> np.ndarray:
+        """The frame's coarse prior: the truth moved by the paper's sampled offset (seeded
+        by the frame's key), as a GPS would give it."""
+        off = sample_init_offset(self._key(rec), self.cfg.sample.init)
+        return apply_offset(MapPose(torch.tensor(rec.gt)), *off).numpy().astype(np.float64)
 
     def _fix(self, fr: SequenceFrame, rec: FrameRecord) -> None:
         """The SIBCL fix from the prior (none inside a simulated outage)."""
@@ -334,6 +344,26 @@ class SequentialLocalizer:
         self.m.fixer.refine(fr, rec, key, step)
         if self.cfg.fix_outlier_fraction > 0 and rec.status == "fix":
             self.m.fixer.inject_outlier(rec, key)
+        self._anchor(fr, rec, key)
+
+    def _anchor(self, fr: SequenceFrame, rec: FrameRecord, key: str) -> None:
+        """Every ``anchor_every_frames`` frames of a fused mode, a second fix of the frame
+        from its own coarse prior (:meth:`_box_prior`), blind to the loop: the batch's
+        referee of the loop's fixes, which all follow the fused prior and so may agree on a
+        wrong drive. Frame 0's own fix already starts from that prior."""
+        every, k = self.cfg.anchor_every_frames, len(self.state.records)
+        if not every or not self.mode.fuse or k % every:
+            return
+        probe = rec
+        if k > 0:
+            probe = FrameRecord(rec.index, rec.name, rec.timestamp, rec.gt, rec.roll_pitch,
+                                rec.height_m, prior=self._box_prior(rec))  # fmt: skip
+            assert self.m.fixer is not None
+            self.m.fixer.refine(fr, probe, key, history=False)
+            if self.cfg.fix_outlier_fraction > 0 and probe.status == "fix":
+                self.m.fixer.inject_outlier(probe, key + "#anchor")
+        if probe.status == "fix" and probe.has_fix:
+            rec.anchor, rec.anchor_cov = probe.fix.copy(), probe.fix_cov.copy()
 
     def _fuse(self, rec: FrameRecord) -> None:
         """The estimate: the iSAM2 update with the fix, or (no fusion) the fix itself, the
@@ -346,6 +376,7 @@ class SequentialLocalizer:
             rec.status = "used" if ok else rec.status
             return
         t0 = time.perf_counter()
+        self._judge_anchor(rec)
         decision = self._correct(rec)
         if rec.status not in NO_FIX_STATUSES or decision.used:
             rec.status = decision.reason
@@ -353,10 +384,44 @@ class SequentialLocalizer:
         rec.est, rec.est_cov = self.smoother.estimate()
         self.state.timing["fusion_s"] += time.perf_counter() - t0
 
+    def _judge_anchor(self, rec: FrameRecord) -> None:
+        """Score the frame's anchor against the online prediction; when the newest
+        ``anchor_relocalize_after`` anchors refute the loop (:func:`anchors_refute`), restart
+        the online smoother at this anchor (``rec.relocalized``; the next :meth:`_correct`
+        starts it)."""
+        if not np.all(np.isfinite(rec.anchor)) or rec.prior_cov is None:
+            return
+        cfg = self.cfg
+        C_anchor = fix_covariance(rec.anchor_cov, self.run_cfg.fusion.fix)
+        rec.anchor_m2 = mahalanobis2(rec.anchor, rec.prior, rec.prior_cov + C_anchor)
+        n = cfg.anchor_relocalize_after
+        if not n:
+            return
+        recent = [rec]  # the window: the latest 2n anchors judged since the last restart
+        for r in reversed(self.state.records):
+            if len(recent) == 2 * n or r.relocalized:
+                break
+            if np.isfinite(r.anchor_m2):
+                recent.append(r)
+        if len(recent) < n:
+            return
+        recent.reverse()
+        gate = self.run_cfg.fusion.fix.gate_chi2
+        if anchors_refute(stack(recent, "prior"), stack(recent, "anchor"),
+                          np.array([r.anchor_m2 > gate for r in recent]), cfg.anchor_agree_m,
+                          cfg.anchor_agree_deg, n):  # fmt: skip
+            log.warning("frame %s: the anchors refute the online estimate (%.1f m off): "
+                        "restarting it at the anchor", rec.name,
+                        float(np.hypot(*(rec.anchor - rec.prior)[:2])))  # fmt: skip
+            rec.prior, rec.prior_cov, rec.relocalized = rec.anchor.copy(), C_anchor, True
+            self.smoother = None
+
     def _correct(self, rec: FrameRecord) -> FixDecision:
-        """The online smoother's update of ``rec``'s node with its fix (started at frame 0)."""
+        """The online smoother's update of ``rec``'s node with its fix (started at frame 0,
+        restarted at a frame whose anchors refuted it)."""
         if self.smoother is None:
-            self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, self.prior_cov0)
+            cov0 = rec.prior_cov if rec.relocalized else self.prior_cov0
+            self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, cov0)
         fix = rec.fix if rec.has_fix else None
         alternatives = (rec.alternatives, rec.alternatives_cov) if len(rec.alternatives) else None
         decision = self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
@@ -392,14 +457,19 @@ class SequentialLocalizer:
         # (robust kernels, two starts, the fallback), the online gate's choices do not bind it
         use = np.array([r.status in ("used", "gate", "unconfirmed") for r in records])
         fix, fix_cov, alternatives = candidates(records)
+        anchor = stack(records, "anchor")
+        anchors = (anchor, stack(records, "anchor_cov")) if np.isfinite(anchor).any() else None
         res = solve_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
                           np.asarray(self.state.dts), fix, fix_cov, use, initial=self.online,
-                          alternatives=alternatives)  # fmt: skip
+                          alternatives=alternatives, anchors=anchors)  # fmt: skip
         for r, e, c in zip(records, res.poses, res.covs, strict=True):
             r.est, r.est_cov = e, c
         self.batch = batch_report(res)
         if res.fallback:
             log.warning("too few fixes agree with the smoothed drive: it is the odometry alone")
+        elif res.referee == "anchors":
+            log.warning("the anchor fixes refute the loop's fixes: the drive follows the anchors "
+                        "and the %d loop fixes that agree with them", res.n_fixes)  # fmt: skip
         self.state.timing["batch_s"] += time.perf_counter() - t0
 
     def _evaluate(self) -> SmoothResult:
@@ -469,6 +539,8 @@ class SequentialLocalizer:
             s.timing["odometry_s"] += time.perf_counter() - t0
         if not self.mode.fuse:
             return
+        if rec.relocalized:
+            self.smoother = None
         if self.smoother is not None:
             self.smoother.predict(s.deltas[k - 1], s.dts[k - 1])
         self._correct(rec)

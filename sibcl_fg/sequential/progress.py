@@ -81,6 +81,8 @@ def _unpack_records(z: Any) -> list[FrameRecord]:
     for k in range(n):
         kw: dict[str, Any] = {}
         for f in fields(FrameRecord):
+            if f"record.{f.name}" not in z:  # a field newer than the progress: its default
+                continue
             value = z[f"record.{f.name}"][k]
             convert = _CONVERT.get(str(f.type))
             kw[f.name] = convert(value) if convert else np.array(value, np.float64)

@@ -63,6 +63,11 @@ class FrameRecord:
     alternatives: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     alternatives_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     hypothesis: int = 0  # the candidate the online fusion used (0: the fix)
+    # the anchor fix (SmoothConfig.anchor_every_frames): from the frame's own coarse prior
+    anchor: np.ndarray = field(default_factory=_nan3)
+    anchor_cov: np.ndarray = field(default_factory=_nan33)
+    anchor_m2: float = float("nan")  # its Mahalanobis^2 to the online prediction
+    relocalized: bool = False  # the online smoother restarted at this frame's anchor
 
     @property
     def has_fix(self) -> bool:

@@ -97,6 +97,14 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
             "n": sum(x.outlier for x in records),
             "used": sum(x.outlier and x.status == "used" for x in records),
         }
+    if cfg.anchor_every_frames:
+        anchor = stack(records, "anchor")
+        summary["anchors"] = {
+            "every_frames": cfg.anchor_every_frames,
+            "n": int(np.isfinite(anchor).all(1).sum()),
+            "relocalizations": [x.name for x in records if x.relocalized],
+            "metrics": trajectory_metrics(anchor, gt),
+        }
     if r.sat_cache is not None:
         summary["sat_cache"] = dict(r.sat_cache)
     if r.calibration is not None:

@@ -1,6 +1,7 @@
 """Terrain of a town at ``cfg.terrain_res_m``: large-scale slopes, 5-15 m bumps, road surfaces
 smoothed across their width with a slight crown, everything off the road raised by the curb
-height (styles with curbs), and the ground flattened under each building."""
+height (styles with curbs) and given a small-scale relief (:data:`ROUGHNESS_M`), and the
+ground flattened under each building."""
 
 from __future__ import annotations
 
@@ -13,6 +14,22 @@ from sibcl_fg.synth.geom2d import resample
 from sibcl_fg.synth.raster import CV_SCALE, CV_SHIFT, Grid
 from sibcl_fg.synth.styles import ROAD_CLASSES
 from sibcl_fg.synth.world import CLASSES, Terrain, TownConfig
+
+ROUGHNESS_M = {"rural": 0.12, "suburb": 0.0, "downtown": 0.0}
+"""m, 1-sigma small-scale relief off the road by style (TownConfig.terrain_rough_m None):
+meadows, furrows and verges; a LiDAR sees it as 3-D structure where the ground would be a
+plane (the rural ground was one, and KISS-ICP slid along it)."""
+ROUGH_CORR_M = 0.8  # m, correlation length of that relief
+ROUGH_RAMP_M = 1.5  # m from the road edge over which it ramps in
+
+
+def _roughness(cfg: TownConfig, m: int, sigma_m: float) -> np.ndarray:
+    """(m, m) float32 correlated relief of 1-sigma ``sigma_m``, from its own random stream
+    (seeded by the town seed) so that every other draw of the town stays as it was."""
+    rng = np.random.default_rng([int(cfg.seed), 0x7E55, 3])
+    z = rng.standard_normal((m, m)).astype(np.float32)
+    z = cv2.GaussianBlur(z, (0, 0), ROUGH_CORR_M / cfg.terrain_res_m)
+    return z * np.float32(sigma_m / max(float(z.std()), 1e-12))
 
 
 def make_terrain(
@@ -55,7 +72,13 @@ def make_terrain(
     d_out = cv2.distanceTransform(1 - road, cv2.DIST_L2, 5) * res
     w = np.clip(d_out / 8.0, 0, 1)
     raise_m = cfg.curb_height_m if curbs else 0.0
-    heights = np.where(road > 0, sm + crown, (1 - w) * sm + w * h + raise_m)
+    off_road = (1 - w) * sm + w * h + raise_m
+    rough_m = cfg.terrain_rough_m
+    if rough_m is None:
+        rough_m = ROUGHNESS_M.get(cfg.style, 0.0)
+    if rough_m > 0:  # from the road edge on: ramps in over ROUGH_RAMP_M
+        off_road = off_road + np.clip(d_out / ROUGH_RAMP_M, 0, 1) * _roughness(cfg, m, rough_m)
+    heights = np.where(road > 0, sm + crown, off_road)
     heights = heights.astype(np.float32)
     return Terrain(xmin=-ext, ymax=ext, res_m=res, heights_m=heights)
 

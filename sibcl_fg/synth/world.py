@@ -67,6 +67,9 @@ class TownConfig:
     origin_alt: float = 115.0  # m, altitude of the origin
     terrain_slope_m: float = 4.0  # m, amplitude of large-scale slopes over the town
     terrain_bump_m: float = 0.08  # m, amplitude of short bumps (5-15 m wavelength)
+    # m, 1-sigma small-scale relief off the road (~1 m correlation); None: the style's
+    # (synth.terrain.ROUGHNESS_M)
+    terrain_rough_m: float | None = None
     curb_height_m: float = 0.15  # m, sidewalk height above the road
     # m, fields around the town core on each side (generate_town's extent is size_m + 2 margin_m
     # square), so that 250 m satellite patches around any drive pose stay inside the world

@@ -231,3 +231,73 @@ def test_the_first_fix_waits_for_agreeing_fixes():
     assert np.median(e_conf) < 0.5 and np.median(e_plain) > np.median(e_conf)
     with pytest.raises(ConfigError, match="confirm_first"):
         from_dict(FusionConfig, {"fix": {"confirm_first": -1}})
+
+
+def _rigidly_moved(T: np.ndarray, yaw_deg: float, shift_m: tuple[float, float]) -> np.ndarray:
+    """Poses ``T`` (N, 3) rotated by ``yaw_deg`` about the first and shifted: a drive that
+    fits the same odometry."""
+    a = math.radians(yaw_deg)
+    R = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    out = T.copy()
+    out[:, :2] = (T[:, :2] - T[0, :2]) @ R.T + T[0, :2] + np.asarray(shift_m)
+    out[:, 2] = T[:, 2] + a
+    return out
+
+
+def _anchors(rng, T_gt, cov, every=10, outliers=0.3):
+    """Anchor fixes every ``every`` frames: the truth with 0.5 m noise, ``outliers`` of them
+    moved 10-20 m in a random direction (covariances kept: the batch must notice)."""
+    n = len(T_gt)
+    pose = np.full((n, 3), np.nan)
+    idx = np.arange(0, n, every)
+    pose[idx] = T_gt[idx] + rng.normal(0, [0.5, 0.5, 0.01], (len(idx), 3))
+    bad = idx[rng.uniform(size=len(idx)) < outliers]
+    r, phi = rng.uniform(10, 20, len(bad)), rng.uniform(0, 2 * math.pi, len(bad))
+    pose[bad, :2] += np.stack([r * np.cos(phi), r * np.sin(phi)], 1)
+    return pose, cov.copy()
+
+
+def test_anchors_refute_a_loop_locked_onto_a_wrong_drive():
+    """The suburb 501 failure: the first fix was 18 deg and 12 m wrong and every later fix
+    of the closed loop searched around the loop's wrong prediction, so all agree with a
+    rigidly moved drive and the batch keeps it. Anchor fixes from each frame's own coarse
+    prior (30 % of them gross outliers) refute it: the result follows the anchors and the
+    truth; with the loop right the anchors change nothing."""
+    rng, T_gt, odom, fix, cov = _drive(11)
+    cfg = FusionConfig()
+    dt, use = np.full(N - 1, DT_S), np.ones(N, bool)
+    wrong_drive = _rigidly_moved(T_gt, 18.0, (8.0, -9.0))
+    loop_fix = wrong_drive + rng.normal(0, [0.3, 0.3, 0.005], (N, 3))
+    anchors = _anchors(rng, T_gt, cov)
+    args = (cfg, wrong_drive[0], PRIOR_COV, odom, dt, loop_fix, cov, use)
+    locked = solve_batch(*args, initial=wrong_drive)
+    assert np.median(position_errors_m(locked.poses, T_gt)) > 5.0 and locked.referee == "off"
+    res = solve_batch(*args, initial=wrong_drive, anchors=anchors)
+    assert res.referee == "anchors" and not res.fallback
+    assert res.n_anchors == 30 and res.anchor_inliers_of_loop < 5 and res.anchor_inliers >= 15
+    assert np.median(position_errors_m(res.poses, T_gt)) < 1.0
+    # the loop right: kept, the anchors add nothing to the graph
+    right = (cfg, T_gt[0], PRIOR_COV, odom, dt, fix, cov, use)
+    plain = solve_batch(*right)
+    kept = solve_batch(*right, anchors=anchors)
+    assert kept.referee == "loop" and kept.anchor_inliers >= 15
+    np.testing.assert_allclose(kept.poses, plain.poses)
+    # too few anchors: no referee
+    few = np.full((N, 3), np.nan)
+    few[[0, 100]] = anchors[0][[0, 100]]
+    assert solve_batch(*args, initial=wrong_drive, anchors=(few, cov)).referee == "off"
+
+
+def test_anchors_replace_fixes_that_are_too_few_to_trust():
+    """Every loop fix wrong and scattered (the fallback would leave the odometry alone from a
+    wrong prior): good anchors give the drive instead."""
+    rng, T_gt, odom, fix, cov = _drive(12)
+    cfg = FusionConfig()
+    dt, use = np.full(N - 1, DT_S), np.ones(N, bool)
+    scattered = fix.copy()
+    scattered[:, :2] += rng.uniform(-30, 30, (N, 2))
+    prior = _rigidly_moved(T_gt, 20.0, (6.0, 6.0))[0]
+    res = solve_batch(cfg, prior, PRIOR_COV, odom, dt, scattered, cov, use,
+                      anchors=_anchors(rng, T_gt, cov, outliers=0.1))  # fmt: skip
+    assert res.referee == "anchors" and not res.fallback
+    assert np.median(position_errors_m(res.poses, T_gt)) < 1.0

@@ -367,6 +367,33 @@ def test_terrain_slopes_bumps_smooth_roads_and_curbs(style: str, towns: dict[str
         assert abs(np.median(steps)) < 0.05
 
 
+def test_rural_ground_has_a_small_scale_relief_off_the_road(towns: dict[str, Town]) -> None:
+    """Meadows and verges are not a plane (a LiDAR's ground rings would repeat and pull
+    KISS-ICP to rest): rural ground off the road has a ~1 m-scale relief of about
+    ROUGHNESS_M, the road none; it comes from its own random stream, so a flat-ground town of
+    the same seed (terrain_rough_m=0) has the same streets and buildings."""
+    from dataclasses import replace
+
+    from sibcl_fg.synth.terrain import ROUGHNESS_M
+
+    rural = towns["rural"]
+    flat = generate_town(replace(rural.config, terrain_rough_m=0.0))
+    d = rural.terrain.heights_m - flat.terrain.heights_m
+    road = np.isin(cv2.resize(rural.ground_class, d.shape[::-1],
+                              interpolation=cv2.INTER_NEAREST), ROAD_IDS)  # fmt: skip
+    far = cv2.erode((~road).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0  # >= 2 m off it
+    inner = cv2.erode(road.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert np.all(d[inner] == 0.0)
+    assert 0.7 * ROUGHNESS_M["rural"] < np.std(d[far]) < 1.3 * ROUGHNESS_M["rural"]
+    # correlated over ~1 m, not per cell: neighbours (0.5 m) are alike
+    pair = far[:, :-1] & far[:, 1:]
+    assert np.corrcoef(d[:, :-1][pair], d[:, 1:][pair])[0, 1] > 0.5
+    np.testing.assert_array_equal(rural.buildings.height_m, flat.buildings.height_m)
+    for a, b in zip(rural.roads.polylines, flat.roads.polylines, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert ROUGHNESS_M["suburb"] == 0.0 and ROUGHNESS_M["downtown"] == 0.0
+
+
 def test_summary_counts(towns: dict[str, Town]) -> None:
     s = town_summary(towns["downtown"])
     assert s["n_buildings"] == len(towns["downtown"].buildings.footprints)

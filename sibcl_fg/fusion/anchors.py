@@ -1,0 +1,71 @@
+"""Anchor fixes online: when do fixes from each frame's own coarse prior, blind to the loop,
+refute the loop's estimate?
+
+A closed loop searches every fix around its own prediction, so once it has locked onto a
+wrong pose its fixes agree with it. An anchor (a fix of the frame from the paper's prior box,
+as a GPS gives it) does not depend on the loop. Over a window of the latest anchors, the loop
+is refuted when at least ``n`` of them disagree with the estimate (Mahalanobis^2 above the
+gate) and agree with each other, one rigid correction of the world (the newest anchor times
+the inverse of its estimate) moving each of their estimates onto its anchor within
+``agree_m`` and ``agree_deg``, while fewer than half as many anchors of the window agree with
+the estimate. A single confident wrong anchor, scattered ones, or a few that agree on the
+same wrong place where as many agree with the loop, refute nothing. No gtsam here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .se2 import compose, inverse, wrap_rad
+
+
+def mahalanobis2(pose: np.ndarray, est: np.ndarray, cov_world: np.ndarray) -> float:
+    """Squared Mahalanobis distance of ``pose`` (3,) to ``est`` (3,) under ``cov_world`` (3, 3)
+    (inf when it is not finite or singular)."""
+    r = np.asarray(pose, float) - np.asarray(est, float)
+    r[2] = wrap_rad(r[2])
+    C = np.asarray(cov_world, float)
+    if not (np.isfinite(r).all() and np.isfinite(C).all()):
+        return math.inf
+    try:
+        return float(r @ np.linalg.solve(C, r))
+    except np.linalg.LinAlgError:
+        return math.inf
+
+
+def world_correction(anchor: np.ndarray, est: np.ndarray) -> np.ndarray:
+    """The world motion (3,) that moves the estimate ``est`` onto ``anchor``: anchor * est^-1."""
+    return compose(np.asarray(anchor, float), inverse(np.asarray(est, float)))
+
+
+def anchors_refute(
+    ests: np.ndarray,
+    anchors: np.ndarray,
+    disagree: np.ndarray,
+    agree_m: float,
+    agree_deg: float,
+    min_support: int,
+) -> bool:
+    """True when the anchors (M, 3) of a window, each judged against its frame's estimate
+    ``ests`` (M, 3) (``disagree`` (M,) bool: outside the gate), refute the estimates: the
+    newest disagrees, at least ``min_support`` of the disagreeing ones (the newest included)
+    are moved onto their anchors, within ``agree_m`` metres and ``agree_deg`` degrees, by the
+    newest anchor's world correction, and fewer than half as many agree with the estimates.
+    Anchors that agree with each other on a wrong place (a repeated block along a street)
+    do not outvote a window in which as many agree with the loop."""
+    ests, anchors = np.asarray(ests, float), np.asarray(anchors, float)
+    disagree = np.asarray(disagree, bool)
+    if len(ests) == 0 or not disagree[-1]:
+        return False
+    C = world_correction(anchors[-1], ests[-1])
+    moved = compose(np.broadcast_to(C, ests.shape), ests)
+    d_m = np.hypot(*(moved[:, :2] - anchors[:, :2]).T)
+    d_deg = np.degrees(np.abs(wrap_rad(moved[:, 2] - anchors[:, 2])))
+    support = int((disagree & (d_m <= agree_m) & (d_deg <= agree_deg)).sum())
+    against = int((~disagree).sum())
+    return support >= min_support and 2 * against < support
+
+
+__all__ = ["anchors_refute", "mahalanobis2", "world_correction"]
