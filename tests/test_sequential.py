@@ -288,7 +288,8 @@ def test_offline_batch_weighs_the_fixes_the_online_gate_refused(
     status = list(cols["fix_status"])
     n_gate, n_used = status.count("gate"), status.count("used")
     assert n_gate >= 1, status
-    assert s["batch"]["n_fixes"] == n_gate + n_used
+    assert s["batch"]["n_fixes_given"] == n_gate + n_used
+    assert s["batch"]["n_fixes"] <= s["batch"]["n_fixes_given"]
 
 
 def test_batch_candidates_put_the_online_choice_first() -> None:

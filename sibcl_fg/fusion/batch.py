@@ -10,9 +10,11 @@ frame the candidate nearest the estimate (Mahalanobis), solve again, until no fr
 online estimate) and dead reckoning moved rigidly onto the fixes (:func:`fix_aligned_start`),
 and keeps the one with the lower graph error: an online run that locked onto a few wrong
 fixes and gated the good ones does not pin the batch to its mistake. At the end the fixes are
-checked against the result: when
-too few agree with it (``fallback``), every fix is dropped and the drive is the prior plus
-odometry, flagged in :class:`BatchResult` so that a summary can say so.
+checked against the result: when too few agree with it (``fallback``), every fix is dropped
+and the drive is the prior plus odometry, flagged in :class:`BatchResult` so that a summary
+can say so; otherwise (``fallback.refit_inliers``) it is solved once more from the fixes that
+agree with it alone, so that many consistent outliers, each pulling a little through the
+robust kernel, do not add up along the odometry.
 
 Every fix of a closed loop searches around the loop's own prediction, so a loop that locked
 onto a wrong pose gets fixes that agree with it: they cannot outvote it. Anchor fixes, each
@@ -74,6 +76,7 @@ class BatchResult:
     n_anchors: int = 0  # usable anchor fixes
     anchor_inliers: int = 0  # anchors agreeing with the result
     anchor_inliers_of_loop: int = 0  # anchors agreeing with the loop fixes' result
+    n_given: int = 0  # usable fixes given to the batch (the refit keeps the agreeing ones)
 
     @property
     def n_fixes(self) -> int:
@@ -382,6 +385,32 @@ def _referee(cfg: FusionConfig, drive: _Drive, sol: _Solution) -> _Referee:
     return _Referee("loop" if keep else "anchors", n_anchors, of_loop, best, inliers)
 
 
+REFIT_ROUNDS = 3
+"""At most this many solves from the agreeing fixes alone (until the set stops changing)."""
+
+
+def _refit(
+    cfg: FusionConfig, drive: _Drive, sol: _Solution, choice: np.ndarray, anchors: bool
+) -> tuple[_Solution, np.ndarray, np.ndarray, gtsam.NonlinearFactorGraph]:
+    """Solve again from the chosen fixes (and, with ``anchors``, the anchors) that agree with
+    ``sol``, until that set stops changing: (solution, choice with the others dropped, the
+    inliers of the original choice, the final graph)."""
+    keep = _agreeing(cfg, drive, choice, sol.in_map())
+    keep_a = _anchors_agreeing(cfg, drive, sol.in_map()) if anchors else None
+    graph = None
+    for _ in range(REFIT_ROUNDS):
+        graph = _graph(cfg, drive, np.where(keep, choice, -1), anchors=keep_a)
+        sol = _optimise(cfg, drive, graph, sol.poses, sol.offset)
+        new = _agreeing(cfg, drive, choice, sol.in_map())
+        new_a = _anchors_agreeing(cfg, drive, sol.in_map()) if anchors else None
+        same_a = keep_a is None or np.array_equal(new_a, keep_a)
+        if np.array_equal(new, keep) and same_a:
+            break
+        keep, keep_a = new, new_a
+    assert graph is not None
+    return sol, np.where(keep, choice, -1), keep, graph
+
+
 def solve_batch(
     cfg: FusionConfig,
     prior_pose: np.ndarray,
@@ -440,6 +469,8 @@ def solve_batch(
         n_used, rounds = int((choice >= 0).sum()), 0
         agree = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
         fallback = _too_few_agree(cfg, ref.n_anchors, agree)
+    if not fallback and cfg.fallback.refit_inliers and n_used:
+        sol, choice, inlier, graph = _refit(cfg, drive, sol, choice, ref.verdict == "anchors")
     if fallback:
         log.warning("batch: only %d of %d fixes agree with the result: odometry only",
                     int(inlier.sum()), n_used)  # fmt: skip
@@ -455,7 +486,8 @@ def solve_batch(
         covs = body_to_world_cov(C_body, sol.poses[:, 2])
     n_anchor_in = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
     return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset,
-                       ref.verdict, ref.n_anchors, n_anchor_in, ref.inliers_of_loop)  # fmt: skip
+                       ref.verdict, ref.n_anchors, n_anchor_in, ref.inliers_of_loop,
+                       int(drive.valid.any(1).sum()))  # fmt: skip
 
 
 def smooth_batch(cfg: FusionConfig, *args: Any, **kwargs: Any) -> tuple[np.ndarray, np.ndarray]:

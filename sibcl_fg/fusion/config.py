@@ -116,6 +116,10 @@ class FallbackConfig:
     # with anchor fixes (independent of the loop): the loop's result is kept while it agrees
     # with at least this share of the anchors that the anchors' own solution agrees with
     referee_keep_share: float = 0.7
+    # solve once more with only the fixes (and anchors) that agree with the result: many
+    # outliers that agree with each other (a loop locked onto a wrong place for a while) each
+    # still pull a little through the Cauchy kernel, and through the odometry they add up
+    refit_inliers: bool = True
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range

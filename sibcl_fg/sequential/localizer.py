@@ -105,6 +105,7 @@ def batch_report(res: Any) -> dict[str, Any]:
     """What the batch smoother did with the fixes (``summary.json["batch"]``)."""
     out: dict[str, Any] = {
         "fallback_to_odometry": bool(res.fallback),
+        "n_fixes_given": int(res.n_given),
         "n_fixes": res.n_fixes,
         "n_inliers": int(res.inlier.sum()),
         "alternatives_used": int((res.hypothesis > 0).sum()),

@@ -301,3 +301,26 @@ def test_anchors_replace_fixes_that_are_too_few_to_trust():
                       anchors=_anchors(rng, T_gt, cov, outliers=0.1))  # fmt: skip
     assert res.referee == "anchors" and not res.fallback
     assert np.median(position_errors_m(res.poses, T_gt)) < 1.0
+
+
+def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
+    """Rural 203: the first 60 of 120 fixes agree on a place 10 m along the road (the loop
+    locked there) and the robust kernel, though it down-weights each, lets all of them pull
+    the drive back through the odometry. Solving again from the agreeing fixes alone
+    (fallback.refit_inliers) removes that pull."""
+    n = 120
+    rng = np.random.default_rng(21)
+    T_gt = curvy_path(n, DT_S, speed_mps=8.0, seed=21)
+    odom = drift_odometry(T_gt, OdomDriftModel(scale_error=0.005), rng)
+    fix, cov, _ = draw_fixes(T_gt, FixErrorModel(0.3, 0.3, 1.0), rng)
+    fix[:60, :2] += np.array([8.0, -6.0])
+    dt, use = np.full(n - 1, DT_S), np.ones(n, bool)
+    # covariances as wide as the calibrated ones (sigma ~1.2 m): 10 m is only ~8 sigma
+    args = (T_gt[0], PRIOR_COV, odom, dt, fix, 16.0 * cov, use)
+    off = from_dict(FusionConfig, {"fallback": {"refit_inliers": False}})
+    pulled = solve_batch(off, *args)
+    refit = solve_batch(FusionConfig(), *args)
+    e_pulled = np.median(position_errors_m(pulled.poses, T_gt)[60:])
+    e_refit = np.median(position_errors_m(refit.poses, T_gt)[60:])
+    assert e_refit < 0.2 * e_pulled and e_refit < 0.15, (e_refit, e_pulled)
+    assert not refit.inlier[:60].any() and refit.inlier[60:].mean() > 0.9
