@@ -7,6 +7,9 @@
 #   scripts/gen_worlds.sh test    # 9 held-out towns (3 per style), seeds 401-409, 1 drive x 120
 #   scripts/gen_worlds.sh seq     # 3 held-out sequential towns (one per style), seeds 501-503,
 #                                 # 1 drive x 300 frames (the sequential issue's drives)
+#   scripts/gen_worlds.sh seqval  # rural 203 again, into data/seqval: the sequential choices'
+#                                 # rural validation town with the rural ground relief, where
+#                                 # data/val/rural_203 predates it and stays the campaign's
 # Models and settings are chosen on `val` only; `test` is reported, never tuned on. The demo
 # uses seeds 301+. Each finished world is moved into place, so a rerun resumes; JOBS=2 runs
 # two towns at once.
@@ -20,7 +23,8 @@ case "${1:-}" in
   test) specs="suburb:401 downtown:402 rural:403 suburb:404 downtown:405 rural:406
                suburb:407 downtown:408 rural:409"; args="--drives 1 --frames 120" ;;
   seq) specs="suburb:501 downtown:502 rural:503"; args="--drives 1 --frames 300" ;;
-  *) echo "usage: $0 train|val|test|seq" >&2; exit 2 ;;
+  seqval) specs="rural:203"; args="--drives 1 --frames 120" ;;
+  *) echo "usage: $0 train|val|test|seq|seqval" >&2; exit 2 ;;
 esac
 mkdir -p "data/$1"
 gen() {
