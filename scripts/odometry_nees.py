@@ -22,7 +22,7 @@ from sibcl_fg.config import load_config
 from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.eval.frames_csv import read_frames_csv
 from sibcl_fg.fusion import FusionConfig
-from sibcl_fg.fusion.noise import odom_step_covariance
+from sibcl_fg.fusion.noise import nees, odom_step_covariance
 from sibcl_fg.fusion.se2 import compose, inverse, wrap_rad
 
 
@@ -43,7 +43,7 @@ def report(run: Path, cfg: FusionConfig) -> dict:
     r = d_est - d_gt
     r[:, 2] = wrap_rad(r[:, 2])
     C = odom_step_covariance(d_est, cfg.odom)
-    nees = np.einsum("ni,ni->n", r, np.linalg.solve(C, r[..., None])[..., 0])
+    d2 = nees(r, C)
     per_axis = (r**2 / np.diagonal(C, axis1=1, axis2=2)).mean(0)
     L_gt = float(np.hypot(d_gt[:, 0], d_gt[:, 1]).sum())
     L_est = float(np.hypot(d_est[:, 0], d_est[:, 1]).sum())
@@ -60,9 +60,9 @@ def report(run: Path, cfg: FusionConfig) -> dict:
         "end_error_m": round(end, 3),
         "end_error_pct": round(100 * end / L_gt, 3) if L_gt > 0 else None,
         "end_yaw_drift_deg": round(float(np.degrees(wrap_rad(aligned[-1, 2] - gt[-1, 2]))), 3),
-        "nees_mean": round(float(nees.mean()), 3),
-        "nees_median": round(float(np.median(nees)), 3),
-        "nees_over_99pct_share": round(float((nees > 11.34).mean()), 4),
+        "nees_mean": round(float(d2.mean()), 3),
+        "nees_median": round(float(np.median(d2)), 3),
+        "nees_over_99pct_share": round(float((d2 > 11.34).mean()), 4),
         "nees_per_axis_mean": [round(float(v), 3) for v in per_axis],
     }
 

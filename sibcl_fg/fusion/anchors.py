@@ -18,21 +18,15 @@ import math
 
 import numpy as np
 
+from .noise import nees
 from .se2 import compose, inverse, wrap_rad
 
 
 def mahalanobis2(pose: np.ndarray, est: np.ndarray, cov_world: np.ndarray) -> float:
     """Squared Mahalanobis distance of ``pose`` (3,) to ``est`` (3,) under ``cov_world`` (3, 3)
-    (inf when it is not finite or singular)."""
-    r = np.asarray(pose, float) - np.asarray(est, float)
-    r[2] = wrap_rad(r[2])
-    C = np.asarray(cov_world, float)
-    if not (np.isfinite(r).all() and np.isfinite(C).all()):
-        return math.inf
-    try:
-        return float(r @ np.linalg.solve(C, r))
-    except np.linalg.LinAlgError:
-        return math.inf
+    (:func:`~sibcl_fg.fusion.noise.nees`; inf when it is not finite or singular)."""
+    d2 = float(nees(np.asarray(pose, float) - np.asarray(est, float), np.asarray(cov_world)))
+    return d2 if math.isfinite(d2) else math.inf
 
 
 def world_correction(anchor: np.ndarray, est: np.ndarray) -> np.ndarray:

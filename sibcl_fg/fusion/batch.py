@@ -50,6 +50,7 @@ from .noise import (
     body_to_world_cov,
     cv_step_covariance,
     fix_covariance,
+    nees,
     odom_step_covariance,
     position_sigma_m,
     step_to_factor_cov,
@@ -230,10 +231,7 @@ def _agreeing(
 
 def _anchors_agreeing(cfg: FusionConfig, drive: _Drive, poses: np.ndarray) -> np.ndarray:
     """The usable anchors that agree with the estimate (N,) bool (``fallback.inlier_chi2``)."""
-    r = drive.anchor_pose - poses
-    r[:, 2] = wrap_rad(r[:, 2])
-    r = np.where(drive.anchor_valid[:, None], r, 0.0)
-    m2 = np.einsum("ni,ni->n", r, np.linalg.solve(drive.anchor_cov, r[..., None])[..., 0])
+    m2 = nees(drive.anchor_pose - poses, drive.anchor_cov)  # NaN where unusable
     return drive.anchor_valid & (m2 <= cfg.fallback.inlier_chi2)
 
 

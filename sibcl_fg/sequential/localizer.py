@@ -386,10 +386,10 @@ class SequentialLocalizer:
         self.state.timing["fusion_s"] += time.perf_counter() - t0
 
     def _judge_anchor(self, rec: FrameRecord) -> None:
-        """Score the frame's anchor against the online prediction; when the newest
-        ``anchor_relocalize_after`` anchors refute the loop (:func:`anchors_refute`), restart
-        the online smoother at this anchor (``rec.relocalized``; the next :meth:`_correct`
-        starts it)."""
+        """Score the frame's anchor against the online prediction; when the latest
+        2 ``anchor_relocalize_after`` anchors judged since the last restart refute the loop
+        (:func:`anchors_refute`), restart the online smoother at this anchor
+        (``rec.relocalized``; the next :meth:`_correct` starts it)."""
         if not np.all(np.isfinite(rec.anchor)) or rec.prior_cov is None:
             return
         cfg = self.cfg
