@@ -55,6 +55,13 @@ data:
       yaw_deg: 30.0         # deg
       seed: 0
   val_crop_jitter_m: 0.0    # m: the paper's protocol
+  # validation at the paper's evaluation sizes (README's Table I protocol), so that best.pt is
+  # chosen by the score it is evaluated with: at the training sizes (256 px, 1000 points) the
+  # step-1900 model scored 1.22 m against the bundled model's 1.43 m, yet was worse than it on
+  # suburb and rural at 512 px / 5000 points
+  val_sample:
+    n_points: 5000
+    sat_size_px: 512        # px
   train_options:
     vary_per_epoch: true
     augment:
@@ -71,7 +78,7 @@ max_time_s: 1800.0          # s per stretch; scripts/campaign.sh resumes
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 150              # steps (scripts/campaign.sh: 100)
+val_every: 200              # steps (a validation at 512 px / 5000 points: ~15 min niced)
 val_max_frames: 120
 val_batch_size: 1
 best_metric: position_median_m

@@ -3,11 +3,14 @@
     python scripts/campaign_curve.py [--log outputs/campaign/log.jsonl] [--eval STEP=DIR ...]
         [--batch 3] [--out campaign/curve.csv] [--png campaign/curve.png]
 
-Rows come from the log's validation lines (``kind == "val"``) and from ``--eval STEP=DIR``
-(``sibcl-fg evaluate`` outputs on the same validation split, e.g. of the starting weights at
-step 0 or of ``last.pt`` between validations). Columns: step, samples (step x batch),
-train_hours (wall clock of the training processes up to that step, summed over the stretches
-of the log), source, position / lateral / longitudinal / yaw medians and lost share.
+Rows come from the log's validation lines (``kind`` ``val``; a ``val_rescore`` line, best.pt
+scored again when a resume changed the validation, counts at best.pt's step) and from
+``--eval STEP=DIR`` (``sibcl-fg evaluate`` outputs on the same validation split, e.g. of the
+starting weights at step 0 or of ``last.pt`` between validations). Columns: step, samples
+(step x batch), train_hours (wall clock of the training processes up to that step, summed
+over the stretches of the log), source (``train_val``: the training sizes; ``val_512px_5000pts``: a validation at
+other sizes, see ``data.val_sample``; ``evaluate``), position / lateral / longitudinal / yaw
+medians and lost share.
 Existing rows of ``--out`` are kept (a campaign spans sessions); a step is written once.
 """
 
@@ -33,6 +36,15 @@ def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> di
             "position_median_m": None if pos is None else round(float(pos), 4),
             "lateral_median_m": med("lateral"), "longitudinal_median_m": med("longitudinal"),
             "yaw_median_deg": med("yaw"), "lost_pct": m.get("lost_pct")}  # fmt: skip
+
+
+def source_of(entry: dict) -> str:
+    """A validation line's source: ``train_val`` (the training's sizes; lines written before
+    the protocol was logged) or ``val_<crop>px_<points>pts`` (``data.val_sample`` set)."""
+    p = entry.get("protocol")
+    if not p:
+        return "train_val"
+    return f"val_{p['sat_size_px']}px_{p['n_points']}pts"
 
 
 def train_hours(log: list[dict]) -> dict[int, float]:
@@ -73,9 +85,11 @@ def main() -> None:
             for r in csv.DictReader(fh):
                 rows[(int(r["step"]), r["source"])] = r
     for e in log:
-        if e.get("kind") == "val":
-            st = int(e["step"])
-            rows[(st, "train_val")] = _row(st, a.batch, hours_at(st), "train_val", e["val"])
+        if e.get("kind") in ("val", "val_rescore"):
+            # a rescore is best.pt's score under a changed validation, at best.pt's step
+            st = int(e["best_step"] if e["kind"] == "val_rescore" else e["step"])
+            src = source_of(e)
+            rows[(st, src)] = _row(st, a.batch, hours_at(st), src, e["val"])
     for item in a.eval:
         step_s, _, path = item.partition("=")
         m = json.loads((Path(path) / "metrics.json").read_text())
@@ -95,7 +109,9 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 3.2))
-        for src, mk in (("train_val", "o-"), ("evaluate", "s--")):
+        sources = sorted({r["source"] for r in ordered})
+        for src in sources:
+            mk = {"train_val": "o-", "evaluate": "s--"}.get(src, "^-")
             pts = [
                 (int(r["samples"]), float(r["position_median_m"]))
                 for r in ordered

@@ -167,6 +167,46 @@ def test_resume_changed_config_keeps_steps(world_root, tmp_path):
     assert more["step"] == 3  # the budget alone: no --force
 
 
+def test_validation_sample_sizes_and_rescore_on_resume(world_root, tmp_path):
+    from sibcl_fg.train import train
+    from sibcl_fg.training.config import split_dataset_config
+
+    cfg = _cfg(world_root, max_steps=2)
+    # data.val_sample: the validation split's own sizes; training keeps its own
+    val_cfg = replace(cfg, max_steps=4, data=replace(cfg.data, val_sample={"n_points": 48}))
+    assert split_dataset_config(val_cfg.data, "test1", False)["sample"].n_points == 48
+    assert split_dataset_config(val_cfg.data, "train", True)["sample"].n_points == 64
+    for bad, msg in (
+        ({"n_pts": 5}, r"data\.val_sample: unknown config key"),
+        ({"n_points": 0}, r"val_sample\.n_points: must be >= 1"),
+        ({"crop_jitter_m": 1.0}, r"val_sample\.crop_jitter_m: set data\.val_crop"),
+    ):
+        with pytest.raises(ConfigError, match=msg):
+            from_dict(type(cfg), {**to_dict(cfg), "data": {**to_dict(cfg.data), "val_sample": bad}})
+
+    full = tmp_path / "full"
+    train(_cfg(world_root, max_steps=4), full, model_factory=StandIn, progress=False)
+    out = tmp_path / "run"
+    train(cfg, out, model_factory=StandIn, progress=False)
+    assert load_checkpoint(out / "best.pt")["step"] == 2
+    # another validation is a config change (--force); best.pt is scored again under it
+    with pytest.raises(ConfigError, match=r"data.val_sample.n_points: None -> 48"):
+        train(val_cfg, out, resume=True, model_factory=StandIn, progress=False)
+    train(val_cfg, out, resume=True, force=True, model_factory=StandIn, progress=False)
+    lines = _log(out / "log.jsonl")
+    rescore = [e for e in lines if e["kind"] == "val_rescore"]
+    assert len(rescore) == 1 and rescore[0]["best_step"] == 2 and rescore[0]["step"] == 2
+    assert rescore[0]["protocol"]["n_points"] == 48 and rescore[0]["val"]["n_frames"] == 2
+    vals = [e for e in lines if e["kind"] == "val"]
+    assert [e["protocol"]["n_points"] for e in vals] == [64, 48]
+    # the new scores are compared with best.pt's new one, not with the old score
+    assert vals[1]["improved"] == (vals[1]["score"] < rescore[0]["score"])
+    # and the rescore drew no random number the training would have drawn
+    a, b = load_checkpoint(full / "last.pt"), load_checkpoint(out / "last.pt")
+    for k, v in a["model"].items():
+        assert torch.equal(b["model"][k], v), f"weights differ after a rescore: {k}"
+
+
 class NonFiniteOnce(StandIn):
     """StandIn whose second training loss is infinite: that step's update must be skipped."""
 

@@ -8,12 +8,11 @@ could not take a single optimizer step is refused when it is built, naming the k
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from sibcl_fg.config import ConfigError, check_range, deep_merge, load_config
+from sibcl_fg.config import ConfigError, check_range, deep_merge, from_dict, load_config, to_dict
 from sibcl_fg.data.build import SampleConfig
 from sibcl_fg.models import ModelConfig
 
@@ -40,10 +39,29 @@ class DataConfig:
     # m: validation keeps the paper's protocol (crop at the GPS point) whatever
     # sample.crop_jitter_m the training split uses
     val_crop_jitter_m: float = 0.0
+    # keys of ``sample`` the validation split takes other values of, e.g. the paper's
+    # evaluation sizes {n_points: 5000, sat_size_px: 512} while training uses cheap ones
+    # (a model is chosen by the score it will be evaluated with); {}: the training's
+    val_sample: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # the bound of sample.crop_jitter_m, which the validation split gets this value as
         check_range("val_crop_jitter_m", self.val_crop_jitter_m, ge=0, le=MAX_CROP_JITTER_M)
+        if "crop_jitter_m" in self.val_sample:
+            raise ConfigError("data.val_sample.crop_jitter_m: set data.val_crop_jitter_m instead")
+        self.validation_sample()  # unknown keys and bad values raise here, naming the key
+
+    def validation_sample(self) -> SampleConfig:
+        """The validation split's :class:`SampleConfig`: ``sample`` with ``val_sample`` and
+        ``val_crop_jitter_m`` applied."""
+        merged = deep_merge(to_dict(self.sample), dict(self.val_sample))
+        merged["crop_jitter_m"] = float(self.val_crop_jitter_m)
+        try:
+            return from_dict(SampleConfig, merged)
+        except ConfigError as err:  # "sample.n_points: ..." -> "val_sample.n_points: ..."
+            msg = str(err)
+            msg = msg[len("sample.") :] if msg.startswith("sample.") else msg
+            raise ConfigError(f"val_sample{'.' if ':' in msg.split()[0] else ': '}{msg}") from err
 
 
 @dataclass
@@ -114,9 +132,7 @@ def load_train_config(
 
 def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str, Any]:
     """The dataset config dict of one split (``make_dataset(data.dataset, ...)``)."""
-    sample = data.sample
-    if not train:
-        sample = dataclasses.replace(sample, crop_jitter_m=float(data.val_crop_jitter_m))
+    sample = data.sample if train else data.validation_sample()
     d: dict[str, Any] = {"root": data.root, "split": split, "sample": sample}
     if data.layout is not None:
         d["layout"] = data.layout
@@ -126,7 +142,16 @@ def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str,
     return d
 
 
+VALIDATION_KEYS = (
+    "data.val_split", "data.val_crop_jitter_m", "data.val_sample", "val_max_frames",
+    "best_metric",
+)  # fmt: skip
+"""Dotted keys that define the validation score: a resumed run that changes one of them
+(``--force``) scores ``best.pt`` again before comparing new scores with it."""
+
+
 __all__ = [
+    "VALIDATION_KEYS",
     "DataConfig",
     "OptimConfig",
     "TrainConfig",

@@ -34,6 +34,7 @@ uninterrupted one would.
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import random
@@ -56,7 +57,7 @@ from sibcl_fg.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from sibcl_fg.config import ConfigError, save_config, to_dict
+from sibcl_fg.config import ConfigError, changed_keys, save_config, to_dict
 from sibcl_fg.data.registry import make_dataset, make_loader, set_epoch
 from sibcl_fg.data.sample import Sample
 from sibcl_fg.errors import CheckpointError
@@ -64,7 +65,7 @@ from sibcl_fg.eval.single_frame import metrics_of_records
 from sibcl_fg.models import SIBCLModel
 from sibcl_fg.runtime import DistContext
 from sibcl_fg.solver.search import check_search_fits_crop
-from sibcl_fg.training.config import TrainConfig, split_dataset_config
+from sibcl_fg.training.config import VALIDATION_KEYS, TrainConfig, split_dataset_config
 from sibcl_fg.training.run_folder import (
     append_log,
     guard_out_dir,
@@ -168,6 +169,7 @@ class Trainer:
         self.done = False
         self._old_run: list[Path] = []
         self._rng_restored = False
+        self._rescore_best = False  # a resume changed how validation scores (load_last)
         self._acc: dict[str, list[float]] = {}
         self._step_t0 = self.t_start
 
@@ -184,6 +186,8 @@ class Trainer:
             self.load_init_weights()
         self.seed_rank()
         self.open_run_folder()
+        if self._rescore_best:
+            self.rescore_best()
         self.wrap_model()
         if self.reached_max_steps():
             self.stop("max_steps")
@@ -273,6 +277,15 @@ class Trainer:
         self.step, self.epoch = int(ckpt["step"]), int(ckpt["epoch"])
         self.batch_in_epoch = int(ckpt.get("batch_in_epoch", 0))
         self.best_val = ckpt.get("best_val")
+        old_cfg = ckpt.get("train_config")
+        changed = changed_keys(old_cfg or {}, to_dict(self.cfg), (), to_dict(TrainConfig()))
+        val_changes = [
+            k
+            for k, _, _ in changed
+            if any(k == v or k.startswith(f"{v}.") for v in VALIDATION_KEYS)
+        ]
+        # an old score is no bar for scores of another validation: best.pt is scored again
+        self._rescore_best = bool(val_changes) and old_cfg is not None
         # the position inside an epoch means nothing with another sharding of the batches
         same_layout = (
             ckpt.get("world_size") == self.world and ckpt.get("batch_size") == self.cfg.batch_size
@@ -437,9 +450,40 @@ class Trainer:
         self.write_log({"kind": "val", "step": self.step, "epoch": self.epoch,
                         "metric": self.cfg.best_metric, "score": score, "best": self.best_val,
                         "improved": improved, "time": time.perf_counter() - self.t_start,
-                        "val": metrics})  # fmt: skip
+                        "protocol": self.validation_protocol(), "val": metrics})  # fmt: skip
         if improved:
             self.save(self.best_path)
+
+    def rescore_best(self) -> None:
+        """After a resume that changed the validation (:data:`VALIDATION_KEYS`): ``best_val``
+        becomes ``best.pt``'s score under the new validation (None without ``best.pt`` or a
+        validation split), so that a later ``best.pt`` is better by the score it is chosen by.
+        The RNG state is kept as it was, so that the training continues bit-exactly."""
+        self.best_val = None
+        if self.val_ds is None or not self.best_path.is_file():
+            return
+        ckpt = load_checkpoint(self.best_path, map_location="cpu")
+        model = copy.deepcopy(self.model)
+        load_state_checked(model, ckpt, self.cfg.model, source=self.best_path)
+        state = rng_state()
+        recs = validation_records(model, self.val_ds, self.cfg, self.ctx)
+        set_rng_state(state)
+        score = validation_score(recs, self.cfg.best_metric)
+        self.best_val = score if math.isfinite(score) else None
+        self.write_log({"kind": "val_rescore", "step": self.step, "best_step": ckpt.get("step"),
+                        "metric": self.cfg.best_metric, "score": score,
+                        "protocol": self.validation_protocol(),
+                        "time": time.perf_counter() - self.t_start,
+                        "val": metrics_of_records(recs)})  # fmt: skip
+        if self.ctx.is_main:
+            log.info("the validation changed: %s (step %s) scores %.4g under it",
+                     self.best_path, ckpt.get("step"), score)  # fmt: skip
+
+    def validation_protocol(self) -> dict[str, Any]:
+        """What the validation score depends on (logged with each score)."""
+        sample = to_dict(self.cfg.data.validation_sample())
+        keep = ("image_size", "n_points", "sat_size_px", "crop_jitter_m")
+        return {"frames": self.cfg.val_max_frames, **{k: sample[k] for k in keep}}
 
     # ------------------------------------------------------------------ output
     def save(self, path: Path) -> None:
