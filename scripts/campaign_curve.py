@@ -8,9 +8,9 @@ scored again when a resume changed the validation, counts at best.pt's step) and
 ``--eval STEP=DIR`` (``sibcl-fg evaluate`` outputs on the same validation split, e.g. of the
 starting weights at step 0 or of ``last.pt`` between validations). Columns: step, samples
 (step x batch), train_hours (wall clock of the training processes up to that step, summed
-over the stretches of the log), source (``train_val``: the training sizes; ``val_512px_5000pts``: a validation at
-other sizes, see ``data.val_sample``; ``evaluate``), position / lateral / longitudinal / yaw
-medians and lost share.
+over the stretches of the log), source (``train_val``: at the training sizes;
+``val_512px_5000pts``: at other sizes, see ``data.val_sample``; ``evaluate``), position /
+lateral / longitudinal / yaw medians and lost share.
 Existing rows of ``--out`` are kept (a campaign spans sessions); a step is written once.
 """
 
