@@ -383,3 +383,55 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
     r.anchor, r.anchor_cov = T_gt[-1].copy(), np.diag([0.3, 0.3, 1e-4])
     loc._judge_anchor(r)
     assert not r.relocalized and np.isfinite(r.anchor_m2)
+
+
+def _rebatch_stub(T_gt: np.ndarray, est: np.ndarray, fixes: np.ndarray, status: list[str]):
+    """A localizer after len(T_gt) frames whose online estimates were ``est``, with the fixes
+    ``fixes`` (status per frame) and the true odometry between the frames."""
+    from sibcl_fg.fusion import OnlineSmoother
+    from sibcl_fg.fusion.se2 import between
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.localizer import SequentialLocalizer, prior_box_covariance
+    from sibcl_fg.sequential.records import FrameRecord
+
+    loc = SequentialLocalizer.__new__(SequentialLocalizer)
+    loc.cfg = loc.run_cfg = SmoothConfig(rebatch_every_frames=10, anchor_every_frames=0)
+    loc.state = P.Progress({})
+    loc.prior_cov0 = prior_box_covariance(loc.cfg.sample.init)
+    C_fix = np.diag([0.3**2, 0.3**2, np.radians(0.5) ** 2])
+    for k in range(len(T_gt)):
+        r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
+        r.prior, r.est = est[k].copy(), est[k].copy()
+        r.fix, r.fix_cov, r.fix_failed, r.status = fixes[k].copy(), C_fix, False, status[k]
+        loc.state.records.append(r)
+        if k:
+            loc.state.deltas.append(between(T_gt[k - 1], T_gt[k]))
+            loc.state.dts.append(0.1)
+    loc.smoother = OnlineSmoother(loc.run_cfg.fusion, est[-1], np.diag([0.04, 0.04, 1e-5]))
+    loc.smoother.correct(None, None)
+    return loc
+
+
+def test_the_causal_batch_restarts_an_online_estimate_the_recent_fixes_refute() -> None:
+    """Online locked 4 m along the road while the fixes of frames 10-39 (gated) are right:
+    the batch over the 40 frames restarts it near the truth. Online right while the older
+    majority of fixes is 4 m off and the recent ones agree with it: no restart."""
+    from sibcl_fg.fusion.se2 import compose
+    from sibcl_fg.fusion.simulate import curvy_path
+
+    T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=3)
+    off = compose(T_gt, np.broadcast_to([4.0, 0.0, 0.0], T_gt.shape))  # 4 m ahead
+    fixes = np.where(np.arange(40)[:, None] < 10, off, T_gt)
+    loc = _rebatch_stub(T_gt, off, fixes, ["used"] * 10 + ["gate"] * 30)
+    restart = loc._rebatch()
+    assert restart is not None
+    pose, cov = restart
+    assert np.hypot(*(pose - T_gt[-1])[:2]) < 0.5 and np.isfinite(cov).all()
+
+    fixes = np.where(np.arange(40)[:, None] < 25, off, T_gt)
+    loc = _rebatch_stub(T_gt, T_gt, fixes, ["used"] * 40)
+    assert loc._rebatch() is None
+    # and only every rebatch_every_frames frames
+    loc = _rebatch_stub(T_gt[:39], off[:39], fixes[:39], ["gate"] * 39)
+    assert loc._rebatch() is None

@@ -102,27 +102,36 @@ def _complete(out: Path) -> bool:
     )
 
 
-@pytest.mark.parametrize("mode", ["offline", "single"])
+# the causal batch at every frame, with the fixes of the tiny model used and a gate so tight
+# that the batch refutes the online estimate: restarts at frames 3 and 4 (2: the batch falls
+# back to the odometry, the online estimate's own), the first of them replayed on the resume
+REBATCH = ("rebatch_every_frames=1", "fusion.fix.gate_chi2=1e-9", "fusion.fix.max_sigma_m=1e4")
+
+
+@pytest.mark.parametrize(("mode", "extra"), [("offline", ()), ("single", ()),
+                                             ("offline", REBATCH)])  # fmt: skip
 def test_a_killed_run_resumes_to_the_uninterrupted_result(
-    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mode: str
+    synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mode: str, extra: tuple
 ) -> None:
     model = _tiny_model()
     full = tmp_path / "full"
-    s_full = smooth(_cfg(synth_root, mode), full, model=model)
+    s_full = smooth(_cfg(synth_root, mode, *extra), full, model=model)
     assert _complete(full)
+    if extra:
+        assert s_full["online_restarts"]["rebatch"][:2] == ["0000000003", "0000000004"]
 
     out = tmp_path / "resumed"
-    _killed_run(monkeypatch, 4, _cfg(synth_root, mode), out, model=model)
+    _killed_run(monkeypatch, 4, _cfg(synth_root, mode, *extra), out, model=model)
     # saved after frames 2 and 4; frame 5 was being fused: no output, marked incomplete
     assert (out / INCOMPLETE).is_file() and not (out / "summary.json").exists()
     saved = load_progress(out / PROGRESS_FILE)
     assert saved.done == 4 and [r.index for r in saved.records] == [0, 1, 2, 3]
 
-    s = smooth(_cfg(synth_root, mode), out, model=model, resume=True)
+    s = smooth(_cfg(synth_root, mode, *extra), out, model=model, resume=True)
     assert _complete(out)
     _same_frames(full, out)
     for key in ("n_frames", "fixes", "n_bridged", "frames_skipped", "metrics", "metrics_fixes",
-                "metrics_prior", "metrics_online"):  # fmt: skip
+                "metrics_prior", "metrics_online", "online_restarts"):  # fmt: skip
         _same_values(s.get(key), s_full.get(key), key)
 
 

@@ -29,6 +29,16 @@ def mahalanobis2(pose: np.ndarray, est: np.ndarray, cov_world: np.ndarray) -> fl
     return d2 if math.isfinite(d2) else math.inf
 
 
+def fix_cost(poses: np.ndarray, fixes: np.ndarray, covs: np.ndarray, k: float) -> float:
+    """How badly a trajectory explains fixes: the Cauchy cost ``sum log(1 + m2 / k^2)`` of
+    each fix (N, 3) against the trajectory's pose (N, 3) of its frame, m2 its Mahalanobis^2
+    under the fix's world covariance (N, 3, 3); rows without a finite distance count nothing.
+    Robust, so that one gross fix cannot decide between two trajectories."""
+    m2 = nees(np.asarray(fixes, float) - np.asarray(poses, float), np.asarray(covs, float))
+    m2 = m2[np.isfinite(m2)]
+    return float(np.log1p(m2 / (k * k)).sum())
+
+
 def world_correction(anchor: np.ndarray, est: np.ndarray) -> np.ndarray:
     """The world motion (3,) that moves the estimate ``est`` onto ``anchor``: anchor * est^-1."""
     return compose(np.asarray(anchor, float), inverse(np.asarray(est, float)))
@@ -62,4 +72,4 @@ def anchors_refute(
     return support >= min_support and 2 * against < support
 
 
-__all__ = ["anchors_refute", "mahalanobis2", "world_correction"]
+__all__ = ["fix_cost", "anchors_refute", "mahalanobis2", "world_correction"]

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
@@ -208,10 +208,8 @@ def _optimise(
 
 def _mahalanobis2(drive: _Drive, poses: np.ndarray) -> np.ndarray:
     """Squared Mahalanobis distance (N, K) of every candidate to the estimate (inf: unusable)."""
-    r = drive.cand_pose - poses[:, None]
-    r[..., 2] = wrap_rad(r[..., 2])
-    m2 = np.einsum("nki,nki->nk", r, np.linalg.solve(drive.cand_cov, r[..., None])[..., 0])
-    return np.where(drive.valid, m2, np.inf)
+    m2 = nees(drive.cand_pose - poses[:, None], drive.cand_cov)  # NaN where unusable
+    return np.where(drive.valid & np.isfinite(m2), m2, np.inf)
 
 
 def _nearest(drive: _Drive, poses: np.ndarray) -> np.ndarray:
@@ -419,7 +417,7 @@ def solve_batch(
     fix_cov_world: np.ndarray,
     use_fix: np.ndarray,
     initial: np.ndarray | None = None,
-    compute_covariance: bool = True,
+    compute_covariance: bool | Literal["last"] = True,
     alternatives: tuple[np.ndarray, np.ndarray] | None = None,
     anchors: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> BatchResult:
@@ -434,7 +432,7 @@ def solve_batch(
     from ``initial`` (N, 3) or dead reckoning from the prior. ``anchors``: fixes independent
     of the loop, poses (N, 3) and covariances (N, 3, 3) (NaN = none), the referee of the
     fixes (module docstring). Covariances come from gtsam.Marginals (NaN when
-    ``compute_covariance`` is False).
+    ``compute_covariance`` is False; ``"last"``: the newest pose's only, the others NaN).
     """
     drive = _prepare(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
                      use_fix, initial, alternatives, anchors)  # fmt: skip
@@ -480,8 +478,9 @@ def solve_batch(
     covs = np.full((n, 3, 3), np.nan)
     if compute_covariance:
         marginals = gtsam.Marginals(graph, sol.values)
-        C_body = np.stack([marginals.marginalCovariance(X(k)) for k in range(n)])
-        covs = body_to_world_cov(C_body, sol.poses[:, 2])
+        ks = [n - 1] if compute_covariance == "last" else range(n)
+        C_body = np.stack([marginals.marginalCovariance(X(k)) for k in ks])
+        covs[list(ks)] = body_to_world_cov(C_body, sol.poses[list(ks), 2])
     n_anchor_in = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
     return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset,
                        ref.verdict, ref.n_anchors, n_anchor_in, ref.inliers_of_loop,

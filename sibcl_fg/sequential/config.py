@@ -90,6 +90,13 @@ class SmoothConfig:
     anchor_relocalize_after: int = 3
     anchor_agree_m: float = 3.0  # m
     anchor_agree_deg: float = 5.0  # deg
+    # online: every N frames the causal batch (fusion.batch.solve_batch over the latest
+    # rebatch_window_frames frames done: every fix weighed, gated ones too, the anchors as
+    # referee, refit on the inliers) solves the past again; when its newest pose disagrees
+    # with the online estimate (Mahalanobis^2 over fusion.fix.gate_chi2), the online smoother
+    # restarts from it, so an online estimate that gated the right fixes out comes back (0: never)
+    rebatch_every_frames: int = 10
+    rebatch_window_frames: int = 300  # frames
     # frames between two saves of the progress (OUT/progress.npz) that --resume continues
     # from after a killed run (0: never saved)
     checkpoint_every_frames: int = 200
@@ -112,6 +119,8 @@ class SmoothConfig:
         check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
+        check_range("rebatch_every_frames", self.rebatch_every_frames, ge=0, le=100_000)
+        check_range("rebatch_window_frames", self.rebatch_window_frames, ge=2, le=100_000)
         if self.fix_frames > 1 and not MODES[self.mode].odometry:
             raise ConfigError(
                 f"fix_frames: {self.fix_frames} frames need the odometry between them; mode "

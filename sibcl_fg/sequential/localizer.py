@@ -42,7 +42,7 @@ from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_off
 from sibcl_fg.data.satmap import XyzTileMap
 from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
-from sibcl_fg.fusion.anchors import anchors_refute, mahalanobis2
+from sibcl_fg.fusion.anchors import anchors_refute, fix_cost, mahalanobis2
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
@@ -321,9 +321,77 @@ class SequentialLocalizer:
             return
         assert self.smoother is not None
         t0 = time.perf_counter()
+        restart = self._rebatch()
+        if restart is not None:
+            rec.rebatched, (rec.restart_pose, rec.restart_cov) = True, restart
+            self.smoother = self._restarted(*restart)
         prior, cov = self.smoother.predict(delta, s.dts[-1])
         s.timing["fusion_s"] += time.perf_counter() - t0
         rec.prior, rec.prior_cov = np.asarray(prior, np.float64), np.asarray(cov, np.float64)
+
+    def _rebatch(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Every ``rebatch_every_frames`` frames: the causal batch over the latest
+        ``rebatch_window_frames`` frames done; its pose and world covariance of the newest of
+        them when they refute the online estimate (Mahalanobis^2 over the gate), else None."""
+        cfg, s = self.cfg, self.state
+        n, every = len(s.records), cfg.rebatch_every_frames
+        if not every or n < 2 or n % every or self.smoother is None:
+            return None
+        j0 = max(0, n - cfg.rebatch_window_frames)
+        recs = s.records[j0:]
+        # the window's first frame: frame 0's coarse prior, or a later frame's online estimate
+        # held no tighter than that prior (the window must be free to move it)
+        start = recs[0].prior if j0 == 0 else recs[0].est
+        res = self._solve(recs, s.deltas[j0 : n - 1], s.dts[j0 : n - 1], start, "last")
+        pose, cov = res.poses[-1], res.covs[-1]
+        est, est_cov = self.smoother.estimate()
+        if not (np.isfinite(pose).all() and np.isfinite(cov).all()):
+            return None
+        fcfg = self.run_cfg.fusion.fix
+        m2 = mahalanobis2(pose, est, est_cov + cov)
+        if not m2 > fcfg.gate_chi2:
+            return None
+        # the batch also weighs old fixes, which may outvote the recent ones: it must explain
+        # the fixes and anchors of the latest frames better than the online estimates did
+        recent = recs[-min(len(recs), 2 * every) :]
+        fixes = np.concatenate([stack(recent, "fix"), stack(recent, "anchor")])
+        covs = fix_covariance(np.concatenate([stack(recent, "fix_cov"),
+                                              stack(recent, "anchor_cov")]), fcfg)  # fmt: skip
+        weighed = np.array([r.status in ("used", "gate", "unconfirmed") for r in recent])
+        fixes[: len(recent)][~weighed] = np.nan
+        poses_batch = np.tile(res.poses[-len(recent) :], (2, 1))
+        poses_online = np.tile(stack(recent, "est"), (2, 1))
+        cost_batch = fix_cost(poses_batch, fixes, covs, fcfg.robust_k)
+        cost_online = fix_cost(poses_online, fixes, covs, fcfg.robust_k)
+        if not cost_batch < cost_online:
+            return None
+        log.info("frame %s: the causal batch refutes the online estimate (%.1f m off, m2 %.0f; "
+                 "cost of the recent fixes %.1f against %.1f): restarting it", recs[-1].name,
+                 float(np.hypot(*(pose - est)[:2])), m2, cost_batch, cost_online)  # fmt: skip
+        return pose.copy(), cov.copy()
+
+    def _restarted(self, pose: np.ndarray, cov: np.ndarray) -> OnlineSmoother:
+        """A new online smoother whose first node (the last frame done) is ``pose``."""
+        smoother = OnlineSmoother(self.run_cfg.fusion, pose, cov)
+        smoother.correct(None, None)
+        return smoother
+
+    def _solve(self, records: list[FrameRecord], deltas: list[np.ndarray | None],
+               dts: list[float], start: np.ndarray,
+               compute_covariance: bool | str = True) -> Any:  # fmt: skip
+        """:func:`solve_batch` of ``records`` (with the odometry steps and their durations
+        between them) from the coarse prior ``start`` of the first: every fix the online pass
+        weighed, gated ones too (the batch judges them afresh: robust kernels, two starts, the
+        referee, the fallback; the online gate's choices do not bind it), and the anchors."""
+        d = np.stack([np.full(3, np.nan) if x is None else x for x in deltas]).reshape(-1, 3)
+        use = np.array([r.status in ("used", "gate", "unconfirmed") for r in records])
+        fix, fix_cov, alternatives = candidates(records)
+        anchor = stack(records, "anchor")
+        anchors = (anchor, stack(records, "anchor_cov")) if np.isfinite(anchor).any() else None
+        return solve_batch(self.run_cfg.fusion, start, self.prior_cov0, d, np.asarray(dts),
+                           fix, fix_cov, use, initial=stack(records, "est"),
+                           compute_covariance=compute_covariance,  # type: ignore[arg-type]
+                           alternatives=alternatives, anchors=anchors)  # fmt: skip
 
     def _box_prior(self, rec: FrameRecord) -> np.ndarray:
         """The frame's coarse prior: the truth moved by the paper's sampled offset (seeded
@@ -453,16 +521,7 @@ class SequentialLocalizer:
         if not self.mode.batch:
             return
         t0 = time.perf_counter()
-        d = np.stack([np.full(3, np.nan) if x is None else x for x in self.state.deltas])
-        # every fix the online pass weighed, gated ones too: the batch judges them afresh
-        # (robust kernels, two starts, the fallback), the online gate's choices do not bind it
-        use = np.array([r.status in ("used", "gate", "unconfirmed") for r in records])
-        fix, fix_cov, alternatives = candidates(records)
-        anchor = stack(records, "anchor")
-        anchors = (anchor, stack(records, "anchor_cov")) if np.isfinite(anchor).any() else None
-        res = solve_batch(self.run_cfg.fusion, records[0].prior, self.prior_cov0, d,
-                          np.asarray(self.state.dts), fix, fix_cov, use, initial=self.online,
-                          alternatives=alternatives, anchors=anchors)  # fmt: skip
+        res = self._solve(records, self.state.deltas, self.state.dts, records[0].prior)
         for r, e, c in zip(records, res.poses, res.covs, strict=True):
             r.est, r.est_cov = e, c
         self.batch = batch_report(res)
@@ -540,6 +599,8 @@ class SequentialLocalizer:
             s.timing["odometry_s"] += time.perf_counter() - t0
         if not self.mode.fuse:
             return
+        if rec.rebatched:
+            self.smoother = self._restarted(rec.restart_pose, rec.restart_cov)
         if rec.relocalized:
             self.smoother = None
         if self.smoother is not None:

@@ -13,6 +13,7 @@ from sibcl_fg.eval.run_metrics import outage_report, trajectory_metrics
 from sibcl_fg.geometry.geodesy import LocalFrame
 
 from .config import SmoothConfig
+from .modes import MODES
 from .records import FrameRecord, stack
 
 
@@ -97,13 +98,20 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
             "n": sum(x.outlier for x in records),
             "used": sum(x.outlier and x.status == "used" for x in records),
         }
-    if cfg.anchor_every_frames:
+    fused = MODES[cfg.mode].fuse  # anchors and restarts exist in the fused modes only
+    if cfg.anchor_every_frames and fused:
         anchor = stack(records, "anchor")
         summary["anchors"] = {
             "every_frames": cfg.anchor_every_frames,
             "n": int(np.isfinite(anchor).all(1).sum()),
             "relocalizations": [x.name for x in records if x.relocalized],
             "metrics": trajectory_metrics(anchor, gt),
+        }
+    if fused:
+        summary["online_restarts"] = {
+            "rebatch_every_frames": cfg.rebatch_every_frames,
+            "rebatch": [x.name for x in records if x.rebatched],
+            "anchors": [x.name for x in records if x.relocalized],
         }
     if r.sat_cache is not None:
         summary["sat_cache"] = dict(r.sat_cache)
