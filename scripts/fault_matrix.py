@@ -2445,6 +2445,7 @@ SWEEP_ZERO_OK = {
     "checkpoint_every_frames",
     "anchor_every_frames",
     "anchor_relocalize_after",
+    "rebatch_every_frames",
     "referee_keep_share",
     "frame_figures",
 }
@@ -2481,6 +2482,8 @@ SWEEP_HUGE_BAD = {
     "anchor_relocalize_after",
     "anchor_agree_m",
     "anchor_agree_deg",
+    "rebatch_every_frames",
+    "rebatch_window_frames",
     "fix_outlier_fraction",
     "sat_zoom",
     "sat_scale",
