@@ -6,7 +6,8 @@
 Rows come from the log's validation lines (``kind`` ``val``; a ``val_rescore`` line, best.pt
 scored again when a resume changed the validation, counts at best.pt's step) and from
 ``--eval STEP=DIR`` (``sibcl-fg evaluate`` outputs on the same validation split, e.g. of the
-starting weights at step 0 or of ``last.pt`` between validations). Columns: step, samples
+starting weights at step 0 or of ``last.pt`` between validations; ``--eval-source`` names
+their source, default ``evaluate``). Columns: step, samples
 (step x batch), train_hours (wall clock of the training processes up to that step, summed
 over the stretches of the log), source (``train_val``: at the training sizes;
 ``val_512px_5000pts``: at other sizes, see ``data.val_sample``; ``evaluate``), position /
@@ -63,6 +64,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--log", type=Path, default=Path("outputs/campaign/log.jsonl"))
     ap.add_argument("--eval", nargs="*", default=[])
+    ap.add_argument(
+        "--eval-source",
+        default="evaluate",
+        help="the source column of the --eval rows (e.g. val_512px_5000pts when "
+        "they score the validation frames as the training's validation does)",
+    )
     ap.add_argument("--batch", type=int, default=3)
     ap.add_argument("--out", type=Path, default=Path("campaign/curve.csv"))
     ap.add_argument("--png", type=Path, default=Path("campaign/curve.png"))
@@ -94,7 +101,7 @@ def main() -> None:
         step_s, _, path = item.partition("=")
         m = json.loads((Path(path) / "metrics.json").read_text())
         st = int(step_s)
-        rows[(st, "evaluate")] = _row(st, a.batch, hours_at(st), "evaluate", m)
+        rows[(st, a.eval_source)] = _row(st, a.batch, hours_at(st), a.eval_source, m)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     ordered = [rows[k] for k in sorted(rows)]
     with open(a.out, "w", newline="") as fh:
