@@ -78,8 +78,11 @@ data:
       enabled: true
       sat_rotation_deg: 180.0
   val_crop_jitter_m: 0.0
+  val_sample:
+    n_points: 5000
+    sat_size_px: 512
 optim:
-  lr: 3.0e-05
+  lr: 1.0e-05
   betas:
   - 0.9
   - 0.999
@@ -92,7 +95,7 @@ max_time_s: 1800.0
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 100
+val_every: 200
 val_max_frames: 120
 val_batch_size: 1
 best_metric: position_median_m
