@@ -93,7 +93,8 @@ class SmoothConfig:
     # online: every N frames the causal batch (fusion.batch.solve_batch over the latest
     # rebatch_window_frames frames done: every fix weighed, gated ones too, the anchors as
     # referee, refit on the inliers) solves the past again; when its newest pose disagrees
-    # with the online estimate (Mahalanobis^2 over fusion.fix.gate_chi2), the online smoother
+    # with the online estimate (Mahalanobis^2 over fusion.fix.gate_chi2) and explains the
+    # fixes and anchors of the latest 2 N frames better (Cauchy cost), the online smoother
     # restarts from it, so an online estimate that gated the right fixes out comes back (0: never)
     rebatch_every_frames: int = 10
     rebatch_window_frames: int = 300  # frames

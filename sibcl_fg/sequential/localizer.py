@@ -32,7 +32,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -61,6 +61,10 @@ log = logging.getLogger(__name__)
 
 STAGES = ("load_s", "odometry_s", "sample_s", "gafe_s", "lm_s", "fusion_s", "batch_s")
 """Stages of ``summary.json["timing_s"]`` (seconds summed over the frames)."""
+
+WEIGHED_STATUSES = ("used", "gate", "unconfirmed")
+"""Statuses of the fixes the online pass weighed (its gate's choice aside): a batch judges
+them all afresh."""
 
 NO_FIX_STATUSES = ("outage", "no_coverage", "failed")
 """Statuses that say why a frame has no fix; the fusion's decision does not replace them."""
@@ -323,7 +327,7 @@ class SequentialLocalizer:
         t0 = time.perf_counter()
         restart = self._rebatch()
         if restart is not None:
-            rec.rebatched, (rec.restart_pose, rec.restart_cov) = True, restart
+            rec.restart_pose, rec.restart_cov = restart
             self.smoother = self._restarted(*restart)
         prior, cov = self.smoother.predict(delta, s.dts[-1])
         s.timing["fusion_s"] += time.perf_counter() - t0
@@ -332,7 +336,9 @@ class SequentialLocalizer:
     def _rebatch(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Every ``rebatch_every_frames`` frames: the causal batch over the latest
         ``rebatch_window_frames`` frames done; its pose and world covariance of the newest of
-        them when they refute the online estimate (Mahalanobis^2 over the gate), else None."""
+        them when they refute the online estimate (Mahalanobis^2 over the gate, and a lower
+        robust cost of the fixes and anchors of the latest 2 ``rebatch_every_frames`` frames
+        than the online estimates had), else None."""
         cfg, s = self.cfg, self.state
         n, every = len(s.records), cfg.rebatch_every_frames
         if not every or n < 2 or n % every or self.smoother is None:
@@ -357,7 +363,7 @@ class SequentialLocalizer:
         fixes = np.concatenate([stack(recent, "fix"), stack(recent, "anchor")])
         covs = fix_covariance(np.concatenate([stack(recent, "fix_cov"),
                                               stack(recent, "anchor_cov")]), fcfg)  # fmt: skip
-        weighed = np.array([r.status in ("used", "gate", "unconfirmed") for r in recent])
+        weighed = np.array([r.status in WEIGHED_STATUSES for r in recent])
         fixes[: len(recent)][~weighed] = np.nan
         poses_batch = np.tile(res.poses[-len(recent) :], (2, 1))
         poses_online = np.tile(stack(recent, "est"), (2, 1))
@@ -378,19 +384,19 @@ class SequentialLocalizer:
 
     def _solve(self, records: list[FrameRecord], deltas: list[np.ndarray | None],
                dts: list[float], start: np.ndarray,
-               compute_covariance: bool | str = True) -> Any:  # fmt: skip
+               compute_covariance: bool | Literal["last"] = True) -> Any:  # fmt: skip
         """:func:`solve_batch` of ``records`` (with the odometry steps and their durations
         between them) from the coarse prior ``start`` of the first: every fix the online pass
         weighed, gated ones too (the batch judges them afresh: robust kernels, two starts, the
         referee, the fallback; the online gate's choices do not bind it), and the anchors."""
         d = np.stack([np.full(3, np.nan) if x is None else x for x in deltas]).reshape(-1, 3)
-        use = np.array([r.status in ("used", "gate", "unconfirmed") for r in records])
+        use = np.array([r.status in WEIGHED_STATUSES for r in records])
         fix, fix_cov, alternatives = candidates(records)
         anchor = stack(records, "anchor")
         anchors = (anchor, stack(records, "anchor_cov")) if np.isfinite(anchor).any() else None
         return solve_batch(self.run_cfg.fusion, start, self.prior_cov0, d, np.asarray(dts),
                            fix, fix_cov, use, initial=stack(records, "est"),
-                           compute_covariance=compute_covariance,  # type: ignore[arg-type]
+                           compute_covariance=compute_covariance,
                            alternatives=alternatives, anchors=anchors)  # fmt: skip
 
     def _box_prior(self, rec: FrameRecord) -> np.ndarray:

@@ -68,11 +68,16 @@ class FrameRecord:
     anchor_cov: np.ndarray = field(default_factory=_nan33)
     anchor_m2: float = float("nan")  # its Mahalanobis^2 to the online prediction
     relocalized: bool = False  # the online smoother restarted at this frame's anchor
-    # the online smoother restarted before this frame's prediction from the causal batch's
-    # pose and world covariance of the frame before (SmoothConfig.rebatch_every_frames)
-    rebatched: bool = False
+    # the causal batch's pose and world covariance of the frame before, which the online
+    # smoother restarted from before this frame's prediction (SmoothConfig.
+    # rebatch_every_frames); NaN: no restart
     restart_pose: np.ndarray = field(default_factory=_nan3)
     restart_cov: np.ndarray = field(default_factory=_nan33)
+
+    @property
+    def rebatched(self) -> bool:
+        """True when the online smoother restarted from the causal batch at this frame."""
+        return bool(np.all(np.isfinite(self.restart_pose)))
 
     @property
     def has_fix(self) -> bool:
