@@ -242,6 +242,54 @@ def test_trainer_skips_a_non_finite_step(world_root, tmp_path):
         assert torch.equal(b["model"][k], v), k
 
 
+def test_ema_weights_are_validated_saved_and_resumed(world_root, tmp_path):
+    from sibcl_fg.train import train
+    from sibcl_fg.training.trainer import seed_everything
+
+    def cfg(steps: int, decay: float):
+        c = _cfg(world_root, max_steps=steps, checkpoint_every=1)
+        return replace(c, optim=replace(c.optim, ema_decay=decay))
+
+    with pytest.raises(ConfigError, match=r"ema_decay: must be >= 0 and < 1"):
+        cfg(1, 1.0)
+    # the trained weights after 0, 1, 2 steps, from a run without the average
+    plain = tmp_path / "plain"
+    train(cfg(1, 0.0), plain, model_factory=StandIn, progress=False)
+    w1 = load_checkpoint(plain / "last.pt")["model"]
+    assert "ema" not in load_checkpoint(plain / "last.pt")["extra"]
+    train(cfg(2, 0.0), plain, resume=True, model_factory=StandIn, progress=False)
+    w2 = load_checkpoint(plain / "last.pt")["model"]
+    seed_everything(0)  # the trainer builds its model right after seeding with cfg.seed
+    w0 = StandIn().state_dict()
+    want = {k: 0.25 * (w0[k] + w1[k]) + 0.5 * w2[k] for k in w0}  # d = 0.5, two updates
+
+    ema = tmp_path / "ema"
+    train(cfg(1, 0.5), ema, model_factory=StandIn, progress=False)
+    train(cfg(2, 0.5), ema, resume=True, model_factory=StandIn, progress=False)  # resumed
+    last = load_checkpoint(ema / "last.pt")
+    for k, v in w2.items():  # the average leaves the training as it was
+        assert torch.equal(last["model"][k], v), k
+        torch.testing.assert_close(last["extra"]["ema"][k], want[k])
+        assert not torch.allclose(want[k], v)  # the test can tell the two apart
+    vals = [e for e in _log(ema / "log.jsonl") if e["kind"] == "val"]
+    assert [(e["step"], e["protocol"]["weights"]) for e in vals] == [(1, "ema"), (2, "ema")]
+    best = load_checkpoint(ema / "best.pt")  # the average of the best validation's step
+    assert best["extra"]["weights"] == "ema"
+    at = {1: {k: 0.5 * (w0[k] + w1[k]) for k in w0}, 2: want}[best["step"]]
+    for k in want:
+        torch.testing.assert_close(best["model"][k], at[k])
+    # switching the average on at a resume (a config change: --force) starts it there
+    train(cfg(2, 0.0), tmp_path / "late", model_factory=StandIn, progress=False)
+    with pytest.raises(ConfigError, match=r"optim.ema_decay: 0.0 -> 0.5"):
+        train(cfg(3, 0.5), tmp_path / "late", resume=True, model_factory=StandIn,
+              progress=False)  # fmt: skip
+    train(cfg(3, 0.5), tmp_path / "late", resume=True, force=True, model_factory=StandIn,
+          progress=False)  # fmt: skip
+    late = load_checkpoint(tmp_path / "late" / "last.pt")
+    for k, v in late["model"].items():
+        torch.testing.assert_close(late["extra"]["ema"][k], 0.5 * (w2[k] + v))
+
+
 def test_max_time_stops_cleanly_and_resumes(world_root, tmp_path):
     from sibcl_fg.train import train
 

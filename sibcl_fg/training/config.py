@@ -72,6 +72,10 @@ class OptimConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.0
     grad_clip: float = 0.0  # max global gradient norm (0: no clipping)
+    # 0: off. Else validation and best.pt use an exponential moving average of the weights,
+    # p_ema <- d p_ema + (1 - d) p after every update (started at the run's first weights;
+    # time constant 1 / (1 - d) steps): at a small batch the last weights wander
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         # checked here, not by torch.optim.Adam once the data and the model are loaded
@@ -81,6 +85,8 @@ class OptimConfig:
                 raise ConfigError(f"betas[{i}]: must be >= 0 and < 1, got {beta!r}")
         check_range("weight_decay", self.weight_decay, ge=0)
         check_range("grad_clip", self.grad_clip, ge=0)
+        if not 0 <= self.ema_decay < 1:  # NaN fails too
+            raise ConfigError(f"ema_decay: must be >= 0 and < 1 (0: off), got {self.ema_decay!r}")
 
 
 @dataclass

@@ -14,6 +14,11 @@
   validation score improves (lower is better: the median camera position error in metres, or
   the mean validation loss), both written atomically (``sibcl_fg.checkpoint``).
 
+With ``optim.ema_decay`` > 0 the trainer also keeps an exponential moving average of the
+weights: validation scores it and ``best.pt`` holds it (as its ``model``, so every reader of a
+checkpoint uses it as it is); ``last.pt`` holds the trained weights as ``model`` and the
+average as ``extra["ema"]``, so that a resume continues both.
+
 Resume: the model, the optimizer, the step, the epoch and the position in it, the best score
 and each rank's RNG state come from ``out_dir/last.pt``; log lines after that step (written
 before an interruption) are dropped. The batch order is a pure function of ``(seed, epoch)``
@@ -172,6 +177,8 @@ class Trainer:
         self._rescore_best = False  # a resume changed how validation scores (load_last)
         self._acc: dict[str, list[float]] = {}
         self._step_t0 = self.t_start
+        self.ema: torch.nn.Module | None = None  # the averaged weights (optim.ema_decay > 0)
+        self._ema_state: dict[str, torch.Tensor] | None = None  # last.pt's, until start_ema
 
     # ------------------------------------------------------------------ the contents page
     def fit(self) -> dict[str, Any]:
@@ -184,6 +191,7 @@ class Trainer:
             self.load_last()
         else:
             self.load_init_weights()
+        self.start_ema()
         self.seed_rank()
         self.open_run_folder()
         if self._rescore_best:
@@ -274,6 +282,7 @@ class Trainer:
             opt = self.cfg.optim
             for group in self.optimizer.param_groups:
                 group.update(lr=opt.lr, betas=tuple(opt.betas), weight_decay=opt.weight_decay)
+        self._ema_state = (ckpt.get("extra") or {}).get("ema")
         self.step, self.epoch = int(ckpt["step"]), int(ckpt["epoch"])
         self.batch_in_epoch = int(ckpt.get("batch_in_epoch", 0))
         self.best_val = ckpt.get("best_val")
@@ -301,6 +310,35 @@ class Trainer:
             self._rng_restored = True
         if self.ctx.is_main:
             log.info("resumed from %s at step %d (epoch %d)", self.last_path, self.step, self.epoch)
+
+    def start_ema(self) -> None:
+        """With ``optim.ema_decay`` > 0: the average starts at last.pt's average or, without
+        one (a new run, or EMA switched on at a resume), at the current weights."""
+        if self.cfg.optim.ema_decay <= 0:
+            return
+        self.ema = copy.deepcopy(self.model).eval()
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+        if self._ema_state is not None:
+            load_state_checked(self.ema, {"model": self._ema_state}, None,
+                               source=f"{self.last_path} (extra.ema)")  # fmt: skip
+        elif self.resume and self.ctx.is_main:
+            log.info("optim.ema_decay %g: the average starts at step %d's weights",
+                     self.cfg.optim.ema_decay, self.step)  # fmt: skip
+        self._ema_state = None
+
+    @torch.no_grad()
+    def update_ema(self) -> None:
+        """``p_ema <- d p_ema + (1 - d) p`` for the parameters; buffers are copied."""
+        if self.ema is None:
+            return
+        d = self.cfg.optim.ema_decay
+        trained = dict(self.model.named_parameters())
+        for name, p in self.ema.named_parameters():
+            p.lerp_(trained[name].detach(), 1.0 - d)
+        for (_, b), (_, b_src) in zip(self.ema.named_buffers(), self.model.named_buffers(),
+                                      strict=True):  # fmt: skip
+            b.copy_(b_src)
 
     def seed_rank(self) -> None:
         """Each rank its own RNG stream (augmentation, priors), unless last.pt restored it."""
@@ -381,6 +419,7 @@ class Trainer:
         grad_norm = self.backward(losses["total"])
         if torch.isfinite(grad_norm):  # equal on every rank (gradients are all-reduced)
             self.optimizer.step()
+            self.update_ema()
         else:
             self.skipped += 1
             log.warning("step %d: non-finite gradient norm, update skipped", self.step)
@@ -441,7 +480,7 @@ class Trainer:
         self.last_val_step = self.step
         if self.val_ds is None:
             return
-        recs = validation_records(self.model, self.val_ds, self.cfg, self.ctx)
+        recs = validation_records(self.ema or self.model, self.val_ds, self.cfg, self.ctx)
         metrics = metrics_of_records(recs)
         score = validation_score(recs, self.cfg.best_metric)
         improved = math.isfinite(score) and (self.best_val is None or score < self.best_val)
@@ -452,7 +491,7 @@ class Trainer:
                         "improved": improved, "time": time.perf_counter() - self.t_start,
                         "protocol": self.validation_protocol(), "val": metrics})  # fmt: skip
         if improved:
-            self.save(self.best_path)
+            self.save(self.best_path, best=True)
 
     def rescore_best(self) -> None:
         """After a resume that changed the validation (:data:`VALIDATION_KEYS`): ``best_val``
@@ -483,17 +522,27 @@ class Trainer:
         """What the validation score depends on (logged with each score)."""
         sample = to_dict(self.cfg.data.validation_sample())
         keep = ("image_size", "n_points", "sat_size_px", "crop_jitter_m")
-        return {"frames": self.cfg.val_max_frames, **{k: sample[k] for k in keep}}
+        weights = "ema" if self.ema is not None else "last"
+        return {"frames": self.cfg.val_max_frames, "weights": weights,
+                **{k: sample[k] for k in keep}}  # fmt: skip
 
     # ------------------------------------------------------------------ output
-    def save(self, path: Path) -> None:
-        """Write a checkpoint of the run's state to ``path`` (every rank's RNG state in it)."""
+    def save(self, path: Path, best: bool = False) -> None:
+        """Write a checkpoint of the run's state to ``path`` (every rank's RNG state in it).
+        With an average of the weights, ``best`` writes it as the model (the weights that
+        were validated), otherwise it rides along in ``extra["ema"]``."""
         states = self.ctx.gather(rng_state())  # every rank joins
         if self.ctx.is_main:
-            save_checkpoint(path, self.model, self.cfg.model, optimizer=self.optimizer,
+            model, extra = self.model, {}
+            if self.ema is not None and best:
+                model, extra = self.ema, {"weights": "ema"}
+            elif self.ema is not None:
+                extra = {"ema": {k: v.detach().cpu() for k, v in self.ema.state_dict().items()}}
+            save_checkpoint(path, model, self.cfg.model, optimizer=self.optimizer,
                             epoch=self.epoch, step=self.step, batch_in_epoch=self.batch_in_epoch,
                             best_val=self.best_val, train_config=self.cfg, rng=states,
-                            world_size=self.world, batch_size=self.cfg.batch_size)  # fmt: skip
+                            world_size=self.world, batch_size=self.cfg.batch_size,
+                            extra=extra)  # fmt: skip
         self.ctx.barrier()
 
     def log_train(self) -> None:
