@@ -2,9 +2,13 @@
 # Evaluate a model end to end (single-frame Table I on the validation and the nine held-out
 # towns in both modes, with crop jitter and from the true pose; the fix calibration on the
 # validation towns; then the sequential runs). Used for the README numbers; writes outputs/.
-#   scripts/final_eval.sh CHECKPOINT [single]      (single: stop after the single-frame part)
-# Worlds: scripts/gen_worlds.sh val and test. The paper's protocol: +-10 m / +-30 deg priors
-# (--init-seed 1), the crop at the GPS point, 5000 points, a 512 px crop.
+#   scripts/final_eval.sh CHECKPOINT [table1|single]   (table1: stop after the Table I runs;
+#                                                       single: after the single-frame part)
+#   MODES="search lm" (default both; "search" alone: the default mode only)
+# Worlds: scripts/gen_worlds.sh val and test (120 frames a town). The paper's protocol:
+# +-10 m / +-30 deg priors (--init-seed 1), the crop at the GPS point, 5000 points, a 512 px
+# crop; the ground image at 624 x 192 px, the size smooth runs at (better than the bundled
+# model's training size 416 x 128 on the validation towns: README, "Image size").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CK=${1:?checkpoint}
@@ -19,15 +23,17 @@ ev() {  # ev OUT TOWN [overrides / options ...]
   [ -f "$out/metrics.json" ] && return 0
   local d; d=$(where "$t")
   $BIN/sibcl-fg evaluate --data "$d" --split "$(split_of "$d")" --checkpoint "$CK" --init-seed 1 \
-    --out "$out" sample.n_points=5000 sample.sat_size_px=512 "$@" > "$out.log" 2>&1
+    --out "$out" sample.n_points=5000 sample.sat_size_px=512 "sample.image_size=[624,192]" "$@" \
+    > "$out.log" 2>&1
 }
 mkdir -p outputs/eval_final
-for mode in search lm; do
+for mode in ${MODES:-search lm}; do
   for t in $VAL $TEST; do step "evaluate $mode $t"; ev outputs/eval_final/$mode/$t $t model.mode=$mode; done
   runs=""; for t in $VAL $TEST; do runs="$runs $t=outputs/eval_final/$mode/$t"; done
   $BIN/python scripts/table1.py $runs --group-by-style --calibrate-on "${VAL// /,}" \
     --out outputs/eval_final/table1_$mode.json > outputs/eval_final/table1_$mode.md
 done
+[ "${2:-}" = table1 ] && { step "Table I runs done"; exit 0; }
 for t in $TEST; do step "jitter $t"; ev outputs/eval_final/jitter10/$t $t sample.crop_jitter_m=10; done
 for t in $TEST; do
   step "from the truth $t"
