@@ -21,7 +21,7 @@ where() { case " $VAL " in *" $1 "*) echo data/val/$1 ;; *) echo data/test/$1 ;;
 ev() {  # ev OUT TOWN [overrides / options ...]
   local out=$1 t=$2; shift 2
   [ -f "$out/metrics.json" ] && return 0
-  local d; d=$(where "$t")
+  local d; d=$(where "$t"); mkdir -p "$(dirname "$out")"
   $BIN/sibcl-fg evaluate --data "$d" --split "$(split_of "$d")" --checkpoint "$CK" --init-seed 1 \
     --out "$out" sample.n_points=5000 sample.sat_size_px=512 "sample.image_size=[624,192]" "$@" \
     > "$out.log" 2>&1
