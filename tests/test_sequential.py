@@ -131,6 +131,42 @@ def test_corrupt_scan_is_skipped_and_bridged(synth_root: Path, tmp_path: Path) -
     assert list(cols["index"]) == [0, 1, 4] and np.isfinite(cols["est_east_m"]).all()
 
 
+def test_odometry_process_gives_the_poses_of_the_serial_path(
+    synth_root: Path, tmp_path: Path
+) -> None:
+    from sibcl_fg.sequential.odometry_ahead import DriveSelection, OdometryAhead
+
+    # a drive with a corrupt scan: the process skips the frame the main process skips
+    root = tmp_path / "world"
+    drive = _drive(synth_root)
+    date = drive.split("_drive_")[0]
+    (root / "raw_data").mkdir(parents=True)
+    shutil.copytree(synth_root / "raw_data" / date, root / "raw_data" / date, symlinks=True)
+    scan = root / "raw_data" / date / drive / "velodyne_points" / "data" / "0000000002.bin"
+    scan.write_bytes(scan.read_bytes()[:1001])
+    runs = {}
+    for ahead in (False, True):
+        cfg = _cfg(root, "odometry", f"odometry_process={str(ahead).lower()}", "kiss.max_threads=1")
+        runs[ahead] = smooth(cfg, tmp_path / f"ahead_{ahead}")
+    cols = {a: read_frames_csv(tmp_path / f"ahead_{a}" / "frames.csv") for a in runs}
+    for key in ("index", "est_east_m", "est_north_m", "est_yaw_deg"):
+        assert np.array_equal(cols[True][key], cols[False][key]), key
+    assert [f["index"] for f in runs[True]["frames_skipped"]] == [2]
+    assert runs[True]["n_bridged"] == runs[False]["n_bridged"] == 1
+    assert runs[True]["timing_ms_per_frame"]["odometry_process_ms"] > 0
+    assert "odometry_process_ms" not in runs[False]["timing_ms_per_frame"]
+    # the process's own failures reach the caller as one error, never a hang
+    bad = DriveSelection(tmp_path / "nowhere", date, "0001", 0, None, 1, "none")
+    with OdometryAhead(bad, _cfg(root, "odometry").kiss, np.eye(4), False) as odo:
+        with pytest.raises(RuntimeError, match="odometry process failed: DataError: .*nowhere"):
+            odo.pose(0)
+    sel = DriveSelection(root / "raw_data", date, drive.split("_drive_")[1][:4], 0, 2, 1, "none")
+    with OdometryAhead(sel, _cfg(root, "odometry").kiss, np.eye(4), False) as odo:
+        assert odo.pose(0).shape == (4, 4) and odo.pose(1).shape == (4, 4)
+        with pytest.raises(RuntimeError, match="frame 3 is not in its drive"):
+            odo.pose(3)
+
+
 def test_too_short_drive_and_bad_config(synth_root: Path, tmp_path: Path) -> None:
     with pytest.raises(DataError, match="needs >= 2"):
         smooth(_cfg(synth_root, "odometry", "stop=1"), tmp_path / "x")

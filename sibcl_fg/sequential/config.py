@@ -50,6 +50,9 @@ class SmoothConfig:
     model: dict[str, Any] = field(default_factory=dict)  # overrides of the checkpoint's model
     sample: SampleConfig = field(default_factory=_default_sample)  # image px, points, crop px
     kiss: KissConfig = field(default_factory=KissConfig)
+    # register the scans in a second process, ahead of the fixes (same poses; on 2 cores
+    # KISS-ICP's time hides behind the network's): false registers them in this process
+    odometry_process: bool = True
     fusion: FusionConfig = field(default_factory=FusionConfig)
     sat_tiles: str = "tiles"  # XYZ tile folder (relative to root, or absolute)
     sat_zoom: int = 18  # slippy-map zoom of the tiles

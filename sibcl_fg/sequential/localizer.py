@@ -46,12 +46,13 @@ from sibcl_fg.fusion.anchors import anchors_refute, fix_cost, mahalanobis2
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
-from sibcl_fg.odometry.kiss import KissOdometry, oxts_motion_velo, planar_deltas
+from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
 
 from . import progress as P
 from .config import SmoothConfig
 from .fixer import SatelliteFixer, load_model
 from .modes import MODES
+from .odometry_ahead import DriveSelection, OdometryAhead, register_frame
 from .records import FrameRecord, stack
 from .satcache import SatFeatureCache
 from .summary import SmoothResult, build_summary
@@ -172,17 +173,20 @@ class SequentialLocalizer:
         """Localize every selected frame of the drive, write the outputs into ``out_dir``;
         returns the summary (also ``summary.json``). ``resume``: go on from the progress a
         killed run left in ``out_dir``."""
-        self._open(Path(out_dir), resume)
-        for index in self._remaining():
-            fr = self._load(index)
-            if fr is not None:
-                rec = self._truth(fr)
-                delta = self._odometry(fr, rec)
-                self._prior(rec, delta)
-                self._fix(fr, rec)
-                self._fuse(rec)
-                self.state.records.append(rec)
-            self._advance()
+        try:
+            self._open(Path(out_dir), resume)
+            for index in self._remaining():
+                fr = self._load(index)
+                if fr is not None:
+                    rec = self._truth(fr)
+                    delta = self._odometry(fr, rec)
+                    self._prior(rec, delta)
+                    self._fix(fr, rec)
+                    self._fuse(rec)
+                    self.state.records.append(rec)
+                self._advance()
+        finally:
+            self._close_odometry()
         self._batch_smooth()
         result = self._evaluate()
         self._write(result)
@@ -195,9 +199,14 @@ class SequentialLocalizer:
         self.progress_path = out / P.PROGRESS_FILE
         self.state = P.Progress(P.plain_config(self.cfg), timing=dict.fromkeys(STAGES, 0.0))
         self.drive = self._open_drive()
+        self.kiss: KissOdometry | None = None
+        self.ahead: OdometryAhead | None = None
+        if self.mode.odometry and self.cfg.odometry_process:  # before the model: it overlaps
+            self.ahead = self._start_ahead()
+        elif self.mode.odometry:
+            self.kiss = KissOdometry(self.cfg.kiss)
         self.run_cfg = self.cfg  # with the fix calibration applied (_open_model)
         self.m = self._open_model()
-        self.kiss = KissOdometry(self.cfg.kiss) if self.mode.odometry else None
         self.odo = _Odometry()
         self.prior_cov0 = prior_box_covariance(self.cfg.sample.init)
         self.smoother: OnlineSmoother | None = None
@@ -217,8 +226,9 @@ class SequentialLocalizer:
         date, rest = cfg.drive.split("_drive_", 1)
         root = Path(cfg.root)
         raw = root / "raw_data" if (root / "raw_data").is_dir() else root
-        seq = KittiSequence(raw, date, rest[:4], start=cfg.start, stop=cfg.stop, step=cfg.step,
-                            verify_images=self.mode.image_check)  # fmt: skip
+        self.selection = DriveSelection(raw, date, rest[:4], cfg.start, cfg.stop, cfg.step,
+                                        self.mode.image_check)  # fmt: skip
+        seq = self.selection.open()
         if len(seq) < 2:
             raise DataError(
                 f"{seq.drive.path}: {len(seq)} frame(s) selected; the sequential localizer "
@@ -230,6 +240,22 @@ class SequentialLocalizer:
                 f"{seq.drive.path}: no readable OXTS packet (the local frame needs one)"
             )
         return _Drive(seq, seq.drive.calib, frame, date)
+
+    def _start_ahead(self) -> OdometryAhead:
+        """The odometry process over the drive's frames (:mod:`.odometry_ahead`)."""
+        return OdometryAhead(self.selection, self.cfg.kiss, self.drive.calib.T_velo2imu,
+                             self.cfg.kiss.seed_from_oxts)  # fmt: skip
+
+    def _close_odometry(self) -> None:
+        """Stop the odometry process (its busy seconds go to the summary's timing)."""
+        if self.ahead is None:
+            return
+        self.ahead.close()
+        self.state.timing["odometry_process_s"] = self.ahead.busy_s
+        if self.ahead.dropped:
+            log.warning("frames %s: registered by the odometry process but skipped here",
+                        self.ahead.dropped)  # fmt: skip
+        self.ahead = None
 
     def _open_model(self) -> _Model:
         """The model, the fix calibration, the satellite feature cache and the fixer."""
@@ -288,28 +314,28 @@ class SequentialLocalizer:
     def _odometry(self, fr: SequenceFrame, rec: FrameRecord) -> np.ndarray | None:
         """Register the scan; the planar step from the previous frame (None: no odometry, the
         first frame, or the frame after a skipped one)."""
-        if self.kiss is None:
+        if self.kiss is None and self.ahead is None:
             return None
         t0 = time.perf_counter()
         T = self._register(fr)
         delta = None
-        if self.odo.T is not None and self.state.prev_ok:
+        if T is not None and self.odo.T is not None and self.state.prev_ok:
             poses, rp = np.stack([self.odo.T, T]), np.stack([self.odo.roll_pitch, rec.roll_pitch])
             delta = planar_deltas(poses, self.drive.calib.T_velo2imu, rp)[0]
         self.odo = _Odometry(T, rec.roll_pitch)
-        self.state.prev_ok = True
+        self.state.prev_ok = T is not None
         self.state.timing["odometry_s"] += time.perf_counter() - t0
         return delta
 
-    def _register(self, fr: SequenceFrame) -> np.ndarray:
-        """KISS-ICP's pose of the frame's scan; the first scan starts the constant-velocity
+    def _register(self, fr: SequenceFrame) -> np.ndarray | None:
+        """KISS-ICP's pose of the frame's scan, from the odometry process (None when it could
+        not load the frame) or registered here; the first scan starts the constant-velocity
         model at the frame's OXTS velocity (``kiss.seed_from_oxts``)."""
+        if self.ahead is not None:
+            return self.ahead.pose(fr.index)
         assert self.kiss is not None
-        if self.kiss.n_registered == 0 and self.cfg.kiss.seed_from_oxts and fr.oxts is not None:
-            motion = oxts_motion_velo(fr.oxts, self.drive.calib.T_velo2imu)
-            if np.isfinite(motion).all():
-                self.kiss.seed_motion(motion)
-        return self.kiss.register(fr.points[:, :3], fr.time_frac)
+        return register_frame(self.kiss, fr, self.drive.calib.T_velo2imu,
+                              self.cfg.kiss.seed_from_oxts)  # fmt: skip
 
     def _prior(self, rec: FrameRecord, delta: np.ndarray | None) -> None:
         """Where the refinement starts: the paper's sampled prior box (frame 0, every frame
@@ -598,7 +624,11 @@ class SequentialLocalizer:
     def _replay(self, k: int, rec: FrameRecord) -> None:
         """Rebuild the odometry and the online smoother's state of record ``k``."""
         s = self.state
-        if self.kiss is not None:
+        if self.ahead is not None:
+            t0 = time.perf_counter()
+            self.odo = _Odometry(self.ahead.pose(rec.index), rec.roll_pitch)
+            s.timing["odometry_s"] += time.perf_counter() - t0
+        elif self.kiss is not None:
             t0 = time.perf_counter()
             fr = self.drive.seq.load(rec.index)
             self.odo = _Odometry(self._register(fr), rec.roll_pitch)
