@@ -242,6 +242,20 @@ def test_trainer_skips_a_non_finite_step(world_root, tmp_path):
         assert torch.equal(b["model"][k], v), k
 
 
+class CountsForwards(StandIn):
+    """StandIn with a floating-point buffer that counts the training forwards (as BatchNorm's
+    running statistics change in training forwards only)."""
+
+    def __init__(self, cfg=None) -> None:
+        super().__init__(cfg)
+        self.register_buffer("seen", torch.zeros(()))
+
+    def forward(self, batch):
+        if self.training:
+            self.seen += 1
+        return super().forward(batch)
+
+
 def test_ema_weights_are_validated_saved_and_resumed(world_root, tmp_path):
     from sibcl_fg.train import train
     from sibcl_fg.training.trainer import seed_everything
@@ -278,6 +292,11 @@ def test_ema_weights_are_validated_saved_and_resumed(world_root, tmp_path):
     at = {1: {k: 0.5 * (w0[k] + w1[k]) for k in w0}, 2: want}[best["step"]]
     for k in want:
         torch.testing.assert_close(best["model"][k], at[k])
+    # floating-point buffers (BatchNorm's running statistics) are averaged as well
+    train(cfg(2, 0.5), tmp_path / "buf", model_factory=CountsForwards, progress=False)
+    ck = load_checkpoint(tmp_path / "buf" / "last.pt")
+    assert float(ck["model"]["seen"]) == 2.0  # two training forwards
+    assert float(ck["extra"]["ema"]["seen"]) == pytest.approx(0.5 * (0.5 * 0 + 0.5 * 1) + 0.5 * 2)
     # switching the average on at a resume (a config change: --force) starts it there
     train(cfg(2, 0.0), tmp_path / "late", model_factory=StandIn, progress=False)
     with pytest.raises(ConfigError, match=r"optim.ema_decay: 0.0 -> 0.5"):

@@ -329,16 +329,19 @@ class Trainer:
 
     @torch.no_grad()
     def update_ema(self) -> None:
-        """``p_ema <- d p_ema + (1 - d) p`` for the parameters; buffers are copied."""
+        """``x_ema <- d x_ema + (1 - d) x`` for the parameters and the floating-point buffers
+        (BatchNorm's running statistics: at batch 3 those of the last weights are an average
+        over ~10 batches, noisier than the weights); other buffers are copied."""
         if self.ema is None:
             return
         d = self.cfg.optim.ema_decay
-        trained = dict(self.model.named_parameters())
-        for name, p in self.ema.named_parameters():
-            p.lerp_(trained[name].detach(), 1.0 - d)
-        for (_, b), (_, b_src) in zip(self.ema.named_buffers(), self.model.named_buffers(),
-                                      strict=True):  # fmt: skip
-            b.copy_(b_src)
+        trained = self.model.state_dict()
+        for name, x in self.ema.state_dict().items():
+            src = trained[name].detach()
+            if x.is_floating_point():
+                x.lerp_(src, 1.0 - d)
+            else:
+                x.copy_(src)
 
     def seed_rank(self) -> None:
         """Each rank its own RNG stream (augmentation, priors), unless last.pt restored it."""
