@@ -60,6 +60,7 @@ FLAT_GROUND_SEED = 0
 ENCODERS = ("light", "vgg16", "vgg19")
 POINT_SOURCES = ("lidar", "flat_ground")
 MODES = ("search", "lm")
+NORM_STATS = ("running", "batch")
 """``search``: exhaustive search on level ``search_level``, then LM on the finer levels;
 ``lm``: the paper's LM from the prior over all levels."""
 
@@ -94,6 +95,11 @@ class ModelConfig:
     contrast_points: int = 256  # points per frame in the InfoNCE
     contrast_tau: float = 0.1  # temperature of the cosine similarities
     contrast_min_sep_px: float = 1.0  # level px: nearer negatives are left out
+    # BatchNorm outside training: "running" (torch's default: the running averages of the
+    # training batches, one set for both views although a satellite image's activations have
+    # a fraction of a ground image's variance) | "batch" (each forward's own statistics, as
+    # the training normalises each view; the running averages are left as they are)
+    norm_stats: str = "running"
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -128,6 +134,10 @@ class ModelConfig:
         check_range("contrast_weight", self.contrast_weight, ge=0)
         check_range("contrast_points", self.contrast_points, ge=2, le=100000)
         check_range("contrast_tau", self.contrast_tau, gt=0)
+        if self.norm_stats not in NORM_STATS:
+            raise ConfigError(
+                f"norm_stats: expected one of {list(NORM_STATS)}, got {self.norm_stats!r}"
+            )
         check_range("contrast_min_sep_px", self.contrast_min_sep_px, ge=0)
 
 
@@ -225,6 +235,20 @@ class SIBCLModel(nn.Module):
         self.solver = LMSolver(cfg.solver, n_levels=len(cfg.strides))
         # log of the search softmax temperature (learned; unused in mode "lm")
         self.search_log_tau = nn.Parameter(torch.tensor(math.log(cfg.search.tau_init)))
+
+    def train(self, mode: bool = True) -> SIBCLModel:
+        """``nn.Module.train``; with ``cfg.norm_stats == "batch"`` the BatchNorm layers keep
+        normalising with each forward's statistics outside training (momentum 0 there, so
+        the running averages stay as the training left them)."""
+        super().train(mode)
+        if self.cfg.norm_stats == "batch":
+            for m in self.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    if not hasattr(m, "train_momentum"):
+                        m.train_momentum = m.momentum
+                    m.train(True)
+                    m.momentum = m.train_momentum if mode else 0.0
+        return self
 
     # ------------------------------------------------------------------ helpers
     def count_parameters(self, trainable_only: bool = False) -> int:

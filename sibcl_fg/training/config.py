@@ -150,7 +150,7 @@ def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str,
 
 VALIDATION_KEYS = (
     "data.val_split", "data.val_crop_jitter_m", "data.val_sample", "val_max_frames",
-    "best_metric",
+    "best_metric", "model.norm_stats",
 )  # fmt: skip
 """Dotted keys that define the validation score: a resumed run that changes one of them
 (``--force``) scores ``best.pt`` again before comparing new scores with it."""

@@ -527,6 +527,7 @@ class Trainer:
         keep = ("image_size", "n_points", "sat_size_px", "crop_jitter_m")
         weights = "ema" if self.ema is not None else "last"
         return {"frames": self.cfg.val_max_frames, "weights": weights,
+                "norm_stats": self.cfg.model.norm_stats,
                 **{k: sample[k] for k in keep}}  # fmt: skip
 
     # ------------------------------------------------------------------ output

@@ -359,3 +359,30 @@ def test_point_sets_give_the_same_fix_and_move_with_the_odometry() -> None:
     assert out["levels"][-1].f_grd.shape[1] == 2 * ps.f_grd[-1].shape[1]
     assert out["points_level"].shape[1] == 2 * ps.points_level.shape[1]
     assert torch.isfinite(out["pose"]).all()
+
+
+def test_norm_stats_batch_normalises_each_view_by_its_own_statistics() -> None:
+    with pytest.raises(ConfigError, match="norm_stats: expected one of"):
+        ModelConfig(norm_stats="instance")
+    torch.manual_seed(0)
+    running = SIBCLModel(ModelConfig(channels=(16, 16, 8))).eval()
+    batch = SIBCLModel(ModelConfig(channels=(16, 16, 8), norm_stats="batch"))
+    batch.load_state_dict(running.state_dict())
+    batch.eval()
+    assert not batch.training  # the model is in eval mode, its BatchNorm layers normalise...
+    bns = [m for m in batch.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    before = [m.running_var.clone() for m in bns]
+    x = torch.rand(1, 3, 64, 64) * 0.2  # a low-variance view, as satellite images are
+    with torch.no_grad():
+        f_batch = batch.gafe(x)[-1][0]
+        f_running = running.gafe(x)[-1][0]
+        # ...as training does: the output of a training-mode forward with the same weights
+        train_mode = SIBCLModel(ModelConfig(channels=(16, 16, 8)))
+        train_mode.load_state_dict(running.state_dict())
+        f_train = train_mode.train().gafe(x)[-1][0]
+    torch.testing.assert_close(f_batch, f_train)
+    assert not torch.allclose(f_batch, f_running, atol=1e-3)
+    for m, v in zip(bns, before, strict=True):  # the running averages are untouched
+        assert torch.equal(m.running_var, v)
+    batch.train()  # training updates them again
+    assert all(m.momentum == 0.1 for m in bns)
