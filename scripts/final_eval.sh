@@ -5,6 +5,8 @@
 #   scripts/final_eval.sh CHECKPOINT [table1|single]   (table1: stop after the Table I runs;
 #                                                       single: after the single-frame part)
 #   MODES="search lm" (default both; "search" alone: the default mode only)
+#   EV=outputs/eval_final (where the single-frame runs go), EVAL_OVERRIDES="key=value ..."
+#   (added to every evaluate, e.g. model.norm_stats=batch)
 # Worlds: scripts/gen_worlds.sh val and test (120 frames a town). The paper's protocol:
 # +-10 m / +-30 deg priors (--init-seed 1), the crop at the GPS point, 5000 points, a 512 px
 # crop; the ground image at 624 x 192 px, the size smooth runs at (better than the bundled
@@ -13,6 +15,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 CK=${1:?checkpoint}
 BIN=.venv/bin
+EV=${EV:-outputs/eval_final}
+read -r -a EXTRA <<< "${EVAL_OVERRIDES:-}"
 VAL="suburb_201 downtown_202 rural_203"
 TEST="suburb_401 downtown_402 rural_403 suburb_404 downtown_405 rural_406 suburb_407 downtown_408 rural_409"
 step() { echo "[final_eval] $(date +%H:%M:%S) $*" >&2; }
@@ -23,26 +27,26 @@ ev() {  # ev OUT TOWN [overrides / options ...]
   [ -f "$out/metrics.json" ] && return 0
   local d; d=$(where "$t"); mkdir -p "$(dirname "$out")"
   $BIN/sibcl-fg evaluate --data "$d" --split "$(split_of "$d")" --checkpoint "$CK" --init-seed 1 \
-    --out "$out" sample.n_points=5000 sample.sat_size_px=512 "sample.image_size=[624,192]" "$@" \
+    --out "$out" sample.n_points=5000 sample.sat_size_px=512 "sample.image_size=[624,192]" "${EXTRA[@]}" "$@" \
     > "$out.log" 2>&1
 }
-mkdir -p outputs/eval_final
+mkdir -p $EV
 for mode in ${MODES:-search lm}; do
-  for t in $VAL $TEST; do step "evaluate $mode $t"; ev outputs/eval_final/$mode/$t $t model.mode=$mode; done
-  runs=""; for t in $VAL $TEST; do runs="$runs $t=outputs/eval_final/$mode/$t"; done
+  for t in $VAL $TEST; do step "evaluate $mode $t"; ev $EV/$mode/$t $t model.mode=$mode; done
+  runs=""; for t in $VAL $TEST; do runs="$runs $t=$EV/$mode/$t"; done
   $BIN/python scripts/table1.py $runs --group-by-style --calibrate-on "${VAL// /,}" \
-    --out outputs/eval_final/table1_$mode.json > outputs/eval_final/table1_$mode.md
+    --out $EV/table1_$mode.json > $EV/table1_$mode.md
 done
 [ "${2:-}" = table1 ] && { step "Table I runs done"; exit 0; }
-for t in $TEST; do step "jitter $t"; ev outputs/eval_final/jitter10/$t $t sample.crop_jitter_m=10; done
+for t in $TEST; do step "jitter $t"; ev $EV/jitter10/$t $t sample.crop_jitter_m=10; done
 for t in $TEST; do
   step "from the truth $t"
-  ev outputs/eval_final/truth/$t $t --init-lateral 0 --init-longitudinal 0 --init-yaw 0
+  ev $EV/truth/$t $t --init-lateral 0 --init-longitudinal 0 --init-yaw 0
 done
-runs=""; for t in $TEST; do runs="$runs $t=outputs/eval_final/jitter10/$t"; done
-$BIN/python scripts/table1.py $runs --group-by-style > outputs/eval_final/table1_jitter10.md
-runs=""; for t in $TEST; do runs="$runs outputs/eval_final/truth/$t"; done
-$BIN/python scripts/bias_report.py $runs --out outputs/eval_final/bias_truth.json > /dev/null
+runs=""; for t in $TEST; do runs="$runs $t=$EV/jitter10/$t"; done
+$BIN/python scripts/table1.py $runs --group-by-style > $EV/table1_jitter10.md
+runs=""; for t in $TEST; do runs="$runs $EV/truth/$t"; done
+$BIN/python scripts/bias_report.py $runs --out $EV/bias_truth.json > /dev/null
 [ "${2:-}" = single ] && { step "single-frame part done"; exit 0; }
 
 drive_of() { ls "$1"/raw_data/*/ | grep _drive_ | head -1; }
