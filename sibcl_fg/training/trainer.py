@@ -512,9 +512,10 @@ class Trainer:
         set_rng_state(state)
         score = validation_score(recs, self.cfg.best_metric)
         self.best_val = score if math.isfinite(score) else None
+        weights = (ckpt.get("extra") or {}).get("weights", "last")  # best.pt's, not the run's
         self.write_log({"kind": "val_rescore", "step": self.step, "best_step": ckpt.get("step"),
                         "metric": self.cfg.best_metric, "score": score,
-                        "protocol": self.validation_protocol(),
+                        "protocol": {**self.validation_protocol(), "weights": weights},
                         "time": time.perf_counter() - self.t_start,
                         "val": metrics_of_records(recs)})  # fmt: skip
         if self.ctx.is_main:
