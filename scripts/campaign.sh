@@ -10,6 +10,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-outputs/campaign}; shift || true
+# with the kernel's autogroup scheduling, nice only ranks processes of one session: lower this
+# session's group too, so that tests and benchmarks started elsewhere keep the cores
+[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
 if [ ! -f "$OUT/last.pt" ] && [ -f campaign/last.pt ]; then
   mkdir -p "$OUT"
   for f in last.pt best.pt log.jsonl config.yaml; do [ -f "campaign/$f" ] && cp "campaign/$f" "$OUT/$f"; done
