@@ -41,11 +41,13 @@ def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> di
 
 def source_of(entry: dict) -> str:
     """A validation line's source: ``train_val`` (the training's sizes; lines written before
-    the protocol was logged) or ``val_<crop>px_<points>pts`` (``data.val_sample`` set)."""
+    the protocol was logged) or ``val_<crop>px_<points>pts`` (``data.val_sample`` set), with
+    ``_bnbatch`` when BatchNorm used each forward's statistics (``model.norm_stats=batch``)."""
     p = entry.get("protocol")
     if not p:
         return "train_val"
-    return f"val_{p['sat_size_px']}px_{p['n_points']}pts"
+    suffix = "_bnbatch" if p.get("norm_stats") == "batch" else ""
+    return f"val_{p['sat_size_px']}px_{p['n_points']}pts{suffix}"
 
 
 def train_hours(log: list[dict]) -> dict[int, float]:
