@@ -18,14 +18,8 @@ import torch
 import yaml
 
 from sibcl_fg.checkpoint import load_checkpoint
-from sibcl_fg.config import (
-    atomic_write_bytes,
-    atomic_write_text,
-    deep_merge,
-    from_dict,
-    parse_overrides,
-    to_dict,
-)
+from sibcl_fg.config import deep_merge, from_dict, parse_overrides, to_dict
+from sibcl_fg.io import atomic_write_bytes, atomic_write_text
 from sibcl_fg.models import ModelConfig
 
 ASSETS = Path(__file__).resolve().parents[1] / "sibcl_fg" / "assets"
