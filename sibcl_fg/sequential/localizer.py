@@ -167,6 +167,8 @@ class SequentialLocalizer:
         self.mode = MODES[cfg.mode]
         self.checkpoint = Path(checkpoint_path) if checkpoint_path is not None else None
         self._given_model = model
+        self.kiss: KissOdometry | None = None  # KISS-ICP here (odometry_process false) ...
+        self.ahead: OdometryAhead | None = None  # ... or in its process (_open)
 
     # ------------------------------------------------------------------ the contents page
     def run(self, out_dir: str | Path, resume: bool = False) -> dict[str, Any]:
@@ -199,8 +201,6 @@ class SequentialLocalizer:
         self.progress_path = out / P.PROGRESS_FILE
         self.state = P.Progress(P.plain_config(self.cfg), timing=dict.fromkeys(STAGES, 0.0))
         self.drive = self._open_drive()
-        self.kiss: KissOdometry | None = None
-        self.ahead: OdometryAhead | None = None
         if self.mode.odometry and self.cfg.odometry_process:  # before the model: it overlaps
             self.ahead = self._start_ahead()
         elif self.mode.odometry:
