@@ -50,6 +50,7 @@ model:
   contrast_points: 256
   contrast_tau: 0.1
   contrast_min_sep_px: 1.0
+  norm_stats: batch
 data:
   dataset: kitti
   root: data/train_all
@@ -88,6 +89,7 @@ optim:
   - 0.999
   weight_decay: 0.0
   grad_clip: 10.0
+  ema_decay: 0.998
 batch_size: 3
 epochs: 1000
 max_steps: null
