@@ -17,10 +17,9 @@ from pathlib import Path
 import torch
 import yaml
 
-from sibcl_fg.checkpoint import load_checkpoint
-from sibcl_fg.config import deep_merge, from_dict, parse_overrides, to_dict
+from sibcl_fg.checkpoint import load_checkpoint, model_config_of
+from sibcl_fg.config import parse_overrides, to_dict
 from sibcl_fg.io import atomic_write_bytes, atomic_write_text
-from sibcl_fg.models import ModelConfig
 
 ASSETS = Path(__file__).resolve().parents[1] / "sibcl_fg" / "assets"
 
@@ -41,8 +40,7 @@ def main() -> None:
     ckpt = load_checkpoint(args.checkpoint)
     bundle = {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng")}
     # the model config a user of the bundle gets (checked against the weights on load)
-    model_cfg = deep_merge(dict(bundle["model_config"]), parse_overrides(args.model))
-    bundle["model_config"] = to_dict(from_dict(ModelConfig, model_cfg, prefix="model"))
+    bundle["model_config"] = to_dict(model_config_of(bundle, parse_overrides(args.model)))
     bundle["extra"] = {**dict(bundle.get("extra") or {}), "bundled_from": str(args.checkpoint)}
     buf = io.BytesIO()
     torch.save(bundle, buf)

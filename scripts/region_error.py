@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.eval.trajectory import position_errors
 from sibcl_fg.sequential import read_frames_csv
 
 
@@ -26,7 +27,8 @@ def region_errors(frames_csv: Path, first: int, last: int) -> dict[str, dict[str
     for key in ("est", "online"):
         if f"{key}_east_m" not in c:
             continue
-        e = np.hypot(c[f"{key}_east_m"] - c["gt_east_m"], c[f"{key}_north_m"] - c["gt_north_m"])
+        gt = np.stack([c["gt_east_m"], c["gt_north_m"]], -1)
+        e = position_errors(gt, np.stack([c[f"{key}_east_m"], c[f"{key}_north_m"]], -1))
         parts = {"inside": e[inside], "outside": e[~inside], "all": e}
         out[key] = {
             f"{name}_{stat}_m": float(fn(v)) if v.size else float("nan")

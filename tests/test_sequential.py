@@ -109,14 +109,21 @@ def test_model_modes_run_the_closed_loop(synth_root: Path, tmp_path: Path, mode:
     assert summary["timing_ms_per_frame"]["gafe_ms"] > 0
 
 
-def test_corrupt_scan_is_skipped_and_bridged(synth_root: Path, tmp_path: Path) -> None:
+def _world_with_corrupt_scan(synth_root: Path, tmp_path: Path) -> tuple[Path, Path]:
+    """A copy of the shared world's drive whose scan of frame 2 is cut to 1001 bytes (not a
+    multiple of 16); returns the world root and that scan's path."""
     root = tmp_path / "world"
     drive = _drive(synth_root)
     date = drive.split("_drive_")[0]
     (root / "raw_data").mkdir(parents=True)
     shutil.copytree(synth_root / "raw_data" / date, root / "raw_data" / date, symlinks=True)
     scan = root / "raw_data" / date / drive / "velodyne_points" / "data" / "0000000002.bin"
-    scan.write_bytes(scan.read_bytes()[:1001])  # not a multiple of 16 bytes
+    scan.write_bytes(scan.read_bytes()[:1001])
+    return root, scan
+
+
+def test_corrupt_scan_is_skipped_and_bridged(synth_root: Path, tmp_path: Path) -> None:
+    root, scan = _world_with_corrupt_scan(synth_root, tmp_path)
     summary = smooth(_cfg(root, "odometry"), tmp_path / "out")
     assert summary["n_frames"] == 4
     assert [f["index"] for f in summary["frames_skipped"]] == [2]
@@ -137,13 +144,9 @@ def test_odometry_process_gives_the_poses_of_the_serial_path(
     from sibcl_fg.sequential.odometry_ahead import DriveSelection, OdometryAhead
 
     # a drive with a corrupt scan: the process skips the frame the main process skips
-    root = tmp_path / "world"
-    drive = _drive(synth_root)
+    root, _ = _world_with_corrupt_scan(synth_root, tmp_path)
+    drive = _drive(root)
     date = drive.split("_drive_")[0]
-    (root / "raw_data").mkdir(parents=True)
-    shutil.copytree(synth_root / "raw_data" / date, root / "raw_data" / date, symlinks=True)
-    scan = root / "raw_data" / date / drive / "velodyne_points" / "data" / "0000000002.bin"
-    scan.write_bytes(scan.read_bytes()[:1001])
     runs = {}
     for ahead in (False, True):
         cfg = _cfg(root, "odometry", f"odometry_process={str(ahead).lower()}", "kiss.max_threads=1")

@@ -60,9 +60,10 @@ FLAT_GROUND_SEED = 0
 ENCODERS = ("light", "vgg16", "vgg19")
 POINT_SOURCES = ("lidar", "flat_ground")
 MODES = ("search", "lm")
-NORM_STATS = ("running", "batch")
 """``search``: exhaustive search on level ``search_level``, then LM on the finer levels;
 ``lm``: the paper's LM from the prior over all levels."""
+NORM_STATS = ("running", "batch")
+"""BatchNorm outside training (``ModelConfig.norm_stats``)."""
 
 
 @dataclass

@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import queue
+import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,8 +75,6 @@ def _child(
 ) -> None:
     """The child: ``(index, T or None, error or None, seconds)`` per frame, then
     ``(None, None, None, 0)``; ``(-1, None, (one line, traceback), 0)`` when it fails."""
-    import time
-
     try:
         seq = sel.open()
         kiss = KissOdometry(kiss_cfg)
