@@ -362,7 +362,8 @@ def test_anchor_fixes_are_the_single_frame_fixes_and_reach_the_batch(
 
     model = _tiny_model()
     single = read_frames_csv(_run(synth_root, tmp_path / "single", model) / "frames.csv")
-    loc = SequentialLocalizer(_cfg(synth_root, "offline", "anchor_every_frames=2"), model=model)
+    cfg = _cfg(synth_root, "offline", "anchor_every_frames=2", "anchor_warmup_frames=0")
+    loc = SequentialLocalizer(cfg, model=model)
     s = loc.run(tmp_path / "off")
     anchor = np.stack([r.anchor for r in loc.state.records])
     has = np.isfinite(anchor).all(1)
@@ -372,6 +373,29 @@ def test_anchor_fixes_are_the_single_frame_fixes_and_reach_the_batch(
     np.testing.assert_allclose(anchor[has, 1], single["fix_north_m"][has], atol=1e-3)
     assert s["batch"]["n_anchors"] <= int(has.sum())
     assert s["batch"]["referee"] in ("off", "loop", "anchors")
+    # the warm-up: every one of the first 3 frames gets an anchor, then every 4th
+    cfg = _cfg(synth_root, "offline", "anchor_every_frames=4", "anchor_warmup_frames=3")
+    loc = SequentialLocalizer(cfg, model=model)
+    sw = loc.run(tmp_path / "warm")
+    anchor = np.stack([r.anchor for r in loc.state.records])
+    has = np.isfinite(anchor).all(1)
+    assert list(np.flatnonzero(has)) == [k for k in (0, 1, 2, 4) if fixed[k]]
+    np.testing.assert_allclose(anchor[has, :2], np.stack([single["fix_east_m"][has],
+                                                          single["fix_north_m"][has]], 1),
+                               atol=1e-3)  # fmt: skip
+    assert sw["anchors"]["warmup_frames"] == 3
+    # frames.csv carries the anchors; a table written before them reads with NaN there
+    from sibcl_fg.sequential.records import write_table
+
+    table = read_frames_csv(tmp_path / "warm" / "frames.csv")
+    np.testing.assert_array_equal(np.isfinite(table["anchor_east_m"]), has)
+    np.testing.assert_allclose(table["anchor_north_m"][has], anchor[has, 1], atol=1e-3)
+    assert np.isfinite(table["anchor_err_lateral_m"][has]).all()
+    assert (table["relocalized"] == 0).all() and np.isfinite(table["fix_hypothesis"]).all()
+    old = tmp_path / "old.csv"
+    write_table(old, FRAMES_COLUMNS, [{c: table[c][k] for c in FRAMES_COLUMNS}
+                                      for k in range(len(has))])  # fmt: skip
+    assert np.isnan(read_frames_csv(old)["anchor_east_m"]).all()
     # without anchors: none computed, no referee
     s0 = smooth(_cfg(synth_root, "offline", "anchor_every_frames=0"), tmp_path / "plain",
                 model=model)  # fmt: skip
@@ -407,7 +431,9 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
         loc._judge_anchor(r)
         if r.relocalized:
             restarted.append(k)
-            np.testing.assert_allclose(r.prior, r.anchor)
+            # at the refuting anchors pooled: each 0.22 m off the truth the same way
+            assert np.hypot(*(r.prior - T_gt[k])[:2]) < 0.3
+            assert np.all(np.linalg.eigvalsh(r.prior_cov - np.diag([0.3, 0.3, 1e-4])) > -1e-9)
             assert loc.smoother is None
             loc.smoother = "restarted"
         loc.state.records.append(r)

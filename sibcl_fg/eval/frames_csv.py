@@ -36,6 +36,15 @@ FRAMES_COLUMNS = (
 )  # fmt: skip
 """Columns of ``frames.csv`` (local metric frame of the drive; ``summary.json`` has its origin)."""
 
+ANCHOR_COLUMNS = (
+    "anchor_east_m", "anchor_north_m", "anchor_yaw_deg",
+    "anchor_err_lateral_m", "anchor_err_longitudinal_m", "anchor_err_yaw_deg",
+    "anchor_mahalanobis2", "relocalized", "fix_hypothesis",
+)  # fmt: skip
+"""Columns written since the anchor fixes (the anchor of the frame, its Mahalanobis^2 to the
+online prediction, whether the online smoother restarted at it, the candidate the online
+fusion used): read when present, NaN otherwise, so older tables still read."""
+
 TEXT_COLUMNS = ("frame", "fix_status")
 """The columns read as strings; every other one is a number (an empty cell reads as NaN)."""
 
@@ -66,7 +75,7 @@ def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
     Raises ``DataError`` naming the file (and the line and column where it applies) for a
     file that is not UTF-8 text, lacks a column of :data:`FRAMES_COLUMNS`, has a row with
     another number of cells than the header (a table cut mid-row by a killed writer) or a cell
-    that is not a number."""
+    that is not a number. The :data:`ANCHOR_COLUMNS` are read when present (NaN otherwise)."""
     path = Path(path)
     header, rows = _read_rows(path)
     if not header:
@@ -85,9 +94,12 @@ def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
                 f"{path}: line {line} has {len(cells)} fields, the header {len(header)} "
                 "(a row cut short: the run was killed while writing?)"
             )
-    pos = {c: header.index(c) for c in FRAMES_COLUMNS}
+    pos = {c: header.index(c) for c in FRAMES_COLUMNS + ANCHOR_COLUMNS if c in header}
     out: dict[str, np.ndarray] = {}
-    for c in FRAMES_COLUMNS:
+    for c in FRAMES_COLUMNS + ANCHOR_COLUMNS:
+        if c not in pos:
+            out[c] = np.full(len(rows), np.nan)
+            continue
         k = pos[c]
         if c in TEXT_COLUMNS:
             out[c] = np.asarray([cells[k] for _, cells in rows])
@@ -105,4 +117,4 @@ def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-__all__ = ["FRAMES_COLUMNS", "TEXT_COLUMNS", "read_frames_csv"]
+__all__ = ["ANCHOR_COLUMNS", "FRAMES_COLUMNS", "TEXT_COLUMNS", "read_frames_csv"]

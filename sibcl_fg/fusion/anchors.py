@@ -9,7 +9,8 @@ gate) and agree with each other, one rigid correction of the world (the newest a
 the inverse of its estimate) moving each of their estimates onto its anchor within
 ``agree_m`` and ``agree_deg``, while fewer than half as many anchors of the window agree with
 the estimate. A single confident wrong anchor, scattered ones, or a few that agree on the
-same wrong place where as many agree with the loop, refute nothing. No gtsam here.
+same wrong place where as many agree with the loop, refute nothing. The loop restarts at the
+refuting anchors pooled (:func:`restart_pose`). No gtsam here.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import math
 import numpy as np
 
 from .noise import nees
-from .se2 import compose, inverse, wrap_rad
+from .se2 import between, compose, inverse, wrap_rad
 
 
 def mahalanobis2(pose: np.ndarray, est: np.ndarray, cov_world: np.ndarray) -> float:
@@ -44,6 +45,37 @@ def world_correction(anchor: np.ndarray, est: np.ndarray) -> np.ndarray:
     return compose(np.asarray(anchor, float), inverse(np.asarray(est, float)))
 
 
+def refuting_anchors(
+    ests: np.ndarray,
+    anchors: np.ndarray,
+    disagree: np.ndarray,
+    agree_m: float,
+    agree_deg: float,
+    min_support: int,
+) -> np.ndarray | None:
+    """The anchors that refute the estimates, as a mask (M,), or None when they do not.
+
+    The anchors (M, 3) of a window are each judged against their frame's estimate ``ests``
+    (M, 3) (``disagree`` (M,) bool: outside the gate). They refute the estimates when the
+    newest disagrees, at least ``min_support`` of the disagreeing ones (the newest included)
+    are moved onto their anchors, within ``agree_m`` metres and ``agree_deg`` degrees, by the
+    newest anchor's world correction, and fewer than half as many agree with the estimates.
+    Anchors that agree with each other on a wrong place (a repeated block along a street)
+    do not outvote a window in which as many agree with the loop. The mask marks the
+    disagreeing anchors so moved (the support)."""
+    ests, anchors = np.asarray(ests, float), np.asarray(anchors, float)
+    disagree = np.asarray(disagree, bool)
+    if len(ests) == 0 or not disagree[-1]:
+        return None
+    C = world_correction(anchors[-1], ests[-1])
+    moved = compose(np.broadcast_to(C, ests.shape), ests)
+    d_m = np.hypot(*(moved[:, :2] - anchors[:, :2]).T)
+    d_deg = np.degrees(np.abs(wrap_rad(moved[:, 2] - anchors[:, 2])))
+    support = disagree & (d_m <= agree_m) & (d_deg <= agree_deg)
+    n_support, against = int(support.sum()), int((~disagree).sum())
+    return support if n_support >= min_support and 2 * against < n_support else None
+
+
 def anchors_refute(
     ests: np.ndarray,
     anchors: np.ndarray,
@@ -52,24 +84,37 @@ def anchors_refute(
     agree_deg: float,
     min_support: int,
 ) -> bool:
-    """True when the anchors (M, 3) of a window, each judged against its frame's estimate
-    ``ests`` (M, 3) (``disagree`` (M,) bool: outside the gate), refute the estimates: the
-    newest disagrees, at least ``min_support`` of the disagreeing ones (the newest included)
-    are moved onto their anchors, within ``agree_m`` metres and ``agree_deg`` degrees, by the
-    newest anchor's world correction, and fewer than half as many agree with the estimates.
-    Anchors that agree with each other on a wrong place (a repeated block along a street)
-    do not outvote a window in which as many agree with the loop."""
+    """True when the anchors refute the estimates (:func:`refuting_anchors`)."""
+    return refuting_anchors(ests, anchors, disagree, agree_m, agree_deg, min_support) is not None
+
+
+def restart_pose(
+    ests: np.ndarray, anchors: np.ndarray, support: np.ndarray, cov_newest: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where to restart a refuted loop: the anchors of the ``support`` (mask (M,)), each carried
+    to the newest frame by the motion between their estimates (the loop's odometry), pooled.
+    Position: the median of the carried anchors, yaw: their circular mean; covariance: the
+    newest anchor's (3, 3) plus the spread of the carried anchors about the pooled pose, so
+    the restart is as sure as the anchors agree (one imprecise newest anchor no longer
+    decides where the loop restarts)."""
     ests, anchors = np.asarray(ests, float), np.asarray(anchors, float)
-    disagree = np.asarray(disagree, bool)
-    if len(ests) == 0 or not disagree[-1]:
-        return False
-    C = world_correction(anchors[-1], ests[-1])
-    moved = compose(np.broadcast_to(C, ests.shape), ests)
-    d_m = np.hypot(*(moved[:, :2] - anchors[:, :2]).T)
-    d_deg = np.degrees(np.abs(wrap_rad(moved[:, 2] - anchors[:, 2])))
-    support = int((disagree & (d_m <= agree_m) & (d_deg <= agree_deg)).sum())
-    against = int((~disagree).sum())
-    return support >= min_support and 2 * against < support
+    idx = np.flatnonzero(np.asarray(support, bool))
+    rel = between(ests[idx], np.broadcast_to(ests[-1], (len(idx), 3)))
+    carried = compose(anchors[idx], rel)
+    pose = np.empty(3)
+    pose[:2] = np.median(carried[:, :2], 0)
+    pose[2] = math.atan2(np.sin(carried[:, 2]).mean(), np.cos(carried[:, 2]).mean())
+    d = carried - pose
+    d[:, 2] = wrap_rad(d[:, 2])
+    spread = d.T @ d / max(len(idx) - 1, 1)
+    return pose, np.asarray(cov_newest, float) + spread
 
 
-__all__ = ["fix_cost", "anchors_refute", "mahalanobis2", "world_correction"]
+__all__ = [
+    "anchors_refute",
+    "fix_cost",
+    "mahalanobis2",
+    "refuting_anchors",
+    "restart_pose",
+    "world_correction",
+]

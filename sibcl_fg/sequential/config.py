@@ -86,6 +86,10 @@ class SmoothConfig:
     # independent of the fused loop; the batch uses them as the referee of the loop's fixes
     # (fusion.batch.solve_batch), the online pass to restart a refuted loop
     anchor_every_frames: int = 10
+    # frames at the start of a drive that each get an anchor (with anchors on): the loop has
+    # nothing to stand on yet, and a confident wrong first fix would lock it until the
+    # regular anchors refute it (anchor_relocalize_after of them: 30+ frames)
+    anchor_warmup_frames: int = 10
     # online: among the latest 2 N anchors, N that disagree with the estimate (Mahalanobis^2
     # over fusion.fix.gate_chi2) and agree with each other (one rigid correction within
     # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
@@ -120,6 +124,7 @@ class SmoothConfig:
         check_range("fix_frames", self.fix_frames, ge=1, le=50)
         check_range("fix_search_min_m", self.fix_search_min_m, gt=0, le=1000)
         check_range("anchor_every_frames", self.anchor_every_frames, ge=0)
+        check_range("anchor_warmup_frames", self.anchor_warmup_frames, ge=0, le=100_000)
         check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)

@@ -42,7 +42,7 @@ from sibcl_fg.data.sampling import InitPoseConfig, apply_offset, sample_init_off
 from sibcl_fg.data.satmap import XyzTileMap
 from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
-from sibcl_fg.fusion.anchors import anchors_refute, fix_cost, mahalanobis2
+from sibcl_fg.fusion.anchors import fix_cost, mahalanobis2, refuting_anchors, restart_pose
 from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
@@ -451,9 +451,10 @@ class SequentialLocalizer:
         """Every ``anchor_every_frames`` frames of a fused mode, a second fix of the frame
         from its own coarse prior (:meth:`_box_prior`), blind to the loop: the batch's
         referee of the loop's fixes, which all follow the fused prior and so may agree on a
-        wrong drive. Frame 0's own fix already starts from that prior."""
+        wrong drive. Frame 0's own fix already starts from that prior. Every frame of the first
+        ``anchor_warmup_frames`` gets one, so a wrong first fix is refuted within a few frames."""
         every, k = self.cfg.anchor_every_frames, len(self.state.records)
-        if not every or not self.mode.fuse or k % every:
+        if not every or not self.mode.fuse or (k % every and k >= self.cfg.anchor_warmup_frames):
             return
         probe = rec
         if k > 0:
@@ -488,8 +489,8 @@ class SequentialLocalizer:
     def _judge_anchor(self, rec: FrameRecord) -> None:
         """Score the frame's anchor against the online prediction; when the latest
         2 ``anchor_relocalize_after`` anchors judged since the last restart refute the loop
-        (:func:`anchors_refute`), restart the online smoother at this anchor
-        (``rec.relocalized``; the next :meth:`_correct` starts it)."""
+        (:func:`refuting_anchors`), restart the online smoother at the refuting anchors pooled
+        (:func:`restart_pose`; ``rec.relocalized``; the next :meth:`_correct` starts it)."""
         if not np.all(np.isfinite(rec.anchor)) or rec.prior_cov is None:
             return
         cfg = self.cfg
@@ -508,13 +509,15 @@ class SequentialLocalizer:
             return
         recent.reverse()
         gate = self.run_cfg.fusion.fix.gate_chi2
-        if anchors_refute(stack(recent, "prior"), stack(recent, "anchor"),
-                          np.array([r.anchor_m2 > gate for r in recent]), cfg.anchor_agree_m,
-                          cfg.anchor_agree_deg, n):  # fmt: skip
-            log.warning("frame %s: the anchors refute the online estimate (%.1f m off): "
-                        "restarting it at the anchor", rec.name,
-                        float(np.hypot(*(rec.anchor - rec.prior)[:2])))  # fmt: skip
-            rec.prior, rec.prior_cov, rec.relocalized = rec.anchor.copy(), C_anchor, True
+        ests, anchors = stack(recent, "prior"), stack(recent, "anchor")
+        support = refuting_anchors(ests, anchors, np.array([r.anchor_m2 > gate for r in recent]),
+                                   cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
+        if support is not None:
+            pose, cov = restart_pose(ests, anchors, support, C_anchor)
+            log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
+                        "restarting it at them", rec.name, int(support.sum()),
+                        float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
+            rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
             self.smoother = None
 
     def _correct(self, rec: FrameRecord) -> FixDecision:

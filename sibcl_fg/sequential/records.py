@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.eval.frames_csv import FRAMES_COLUMNS, read_frames_csv
+from sibcl_fg.eval.frames_csv import ANCHOR_COLUMNS, FRAMES_COLUMNS, read_frames_csv
 from sibcl_fg.eval.run_metrics import planar_errors
 from sibcl_fg.eval.trajectory import distance_travelled
 from sibcl_fg.geometry.geodesy import LocalFrame
@@ -109,6 +109,7 @@ def _frame_row(r: FrameRecord, k: int, a: dict[str, np.ndarray]) -> dict[str, An
     fs = np.sqrt(np.abs(np.diag(r.fix_cov)))  # NaN where there is no fix
     fc, cov, online = r.fix_cov, a["cov"][k], a["online"][k]
     err, perr, ferr, oerr = a["err"][k], a["err_prior"][k], a["err_fix"][k], a["err_online"][k]
+    aerr = a["err_anchor"][k]
     return {
         "frame": r.name, "index": r.index, "timestamp": r.timestamp, "dist_m": a["dist"][k],
         "gt_east_m": r.gt[0], "gt_north_m": r.gt[1], "gt_yaw_deg": _deg(r.gt[2]),
@@ -132,6 +133,11 @@ def _frame_row(r: FrameRecord, k: int, a: dict[str, np.ndarray]) -> dict[str, An
         "online_err_lateral_m": oerr[0], "online_err_longitudinal_m": oerr[1],
         "online_err_yaw_deg": oerr[2],
         "fix_outlier": r.outlier,
+        "anchor_east_m": r.anchor[0], "anchor_north_m": r.anchor[1],
+        "anchor_yaw_deg": _deg(r.anchor[2]),
+        "anchor_err_lateral_m": aerr[0], "anchor_err_longitudinal_m": aerr[1],
+        "anchor_err_yaw_deg": aerr[2], "anchor_mahalanobis2": r.anchor_m2,
+        "relocalized": r.relocalized, "fix_hypothesis": r.hypothesis,
     }  # fmt: skip
 
 
@@ -146,6 +152,7 @@ def frames_rows(records: Sequence[FrameRecord], online: np.ndarray) -> list[dict
         "err_prior": planar_errors(stack(records, "prior"), gt),
         "err_fix": planar_errors(stack(records, "fix"), gt),
         "err_online": planar_errors(online, gt),
+        "err_anchor": planar_errors(stack(records, "anchor"), gt),
         "dist": distance_travelled(gt[:, :2]),
     }
     return [_frame_row(r, k, a) for k, r in enumerate(records)]
@@ -170,8 +177,12 @@ def write_table(path: str | Path, columns: Sequence[str], rows: Sequence[dict[st
     return write_csv(path, columns, ([cell(r.get(c)) for c in columns] for r in rows))
 
 
+FRAMES_WRITTEN = FRAMES_COLUMNS + ANCHOR_COLUMNS
+"""The columns ``frames.csv`` is written with."""
+
 __all__ = [
     "FRAMES_COLUMNS",
+    "FRAMES_WRITTEN",
     "TRAJECTORY_COLUMNS",
     "FrameRecord",
     "cell",

@@ -103,6 +103,7 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
         anchor = stack(records, "anchor")
         summary["anchors"] = {
             "every_frames": cfg.anchor_every_frames,
+            "warmup_frames": cfg.anchor_warmup_frames,
             "n": int(np.isfinite(anchor).all(1).sum()),
             "relocalizations": [x.name for x in records if x.relocalized],
             "metrics": trajectory_metrics(anchor, gt),

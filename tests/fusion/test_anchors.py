@@ -8,7 +8,13 @@ import math
 
 import numpy as np
 
-from sibcl_fg.fusion.anchors import anchors_refute, mahalanobis2, world_correction
+from sibcl_fg.fusion.anchors import (
+    anchors_refute,
+    mahalanobis2,
+    refuting_anchors,
+    restart_pose,
+    world_correction,
+)
 from sibcl_fg.fusion.se2 import compose
 from sibcl_fg.fusion.simulate import curvy_path
 
@@ -54,6 +60,34 @@ def test_a_repeated_block_does_not_outvote_a_window_that_agrees_with_the_loop():
     assert not anchors_refute(ests, anchors, disagree, 3.0, 5.0, 3)
     # only one agreeing with the loop in the window: the three wrong ones carry it
     assert anchors_refute(ests[2:], anchors[2:], disagree[2:], 3.0, 5.0, 3)
+
+
+def test_the_restart_pools_the_refuting_anchors():
+    """The 202 warm-up restart: five anchors refute a loop 14 m off; the newest is 2.5 m off
+    the truth, the four before it 0.2 m. The loop restarts at the pooled anchors (carried to
+    the newest frame by the loop's own motion), near the truth, not at the newest one, and
+    the restart covariance covers what the anchors disagree by."""
+    T_gt = curvy_path(100, 0.1, speed_mps=8.0, seed=6)
+    idx = np.arange(4, 9)
+    ests = _moved(T_gt[idx], np.array([-3.0, -13.0, math.radians(-3.0)]))
+    rng = np.random.default_rng(1)
+    anchors = T_gt[idx] + rng.normal(0, [0.2, 0.2, 0.003], (5, 3))
+    anchors[-1, :2] += [1.5, -2.0]  # an imprecise newest anchor, 2.5 m off
+    support = refuting_anchors(ests, anchors, np.ones(5, bool), 3.0, 5.0, 3)
+    assert support is not None and support.sum() >= 3
+    C_newest = np.diag([0.09, 0.09, 1e-4])
+    pose, cov = restart_pose(ests, anchors, support, C_newest)
+    assert np.hypot(*(pose - T_gt[idx[-1]])[:2]) < 0.5
+    assert np.hypot(*(anchors[-1] - T_gt[idx[-1]])[:2]) > 2.0
+    assert np.all(np.linalg.eigvalsh(cov - C_newest) >= -1e-12)  # never surer than the anchor
+    assert cov[0, 0] + cov[1, 1] > 1.0  # the newest anchor's 2.5 m disagreement shows
+    # anchors that agree exactly: the pooled pose is theirs (carried), the covariance the anchor's
+    exact = T_gt[idx].copy()
+    pose, cov = restart_pose(ests, exact, np.ones(5, bool), C_newest)
+    np.testing.assert_allclose(pose, T_gt[idx[-1]], atol=1e-9)
+    np.testing.assert_allclose(cov, C_newest, atol=1e-12)
+    # no refutation: None, and anchors_refute says False
+    assert refuting_anchors(ests, exact, np.zeros(5, bool), 3.0, 5.0, 3) is None
 
 
 def test_mahalanobis2_of_an_anchor():
