@@ -2393,7 +2393,9 @@ def run_case(c: Case, fx: Fixtures, work: Path) -> Result:
 SWEEP_VALUES = {"negative": -1, "zero": 0, "nan": ".nan", "inf": ".inf", "huge": "1e12"}
 """The values of the key sweep (YAML spelling of the override)."""
 
-SWEEP_NEGATIVE_OK = {"train:seed", "init.seed", "evaluate:init-seed", "quality_coef", "min_z_m"}
+SWEEP_NEGATIVE_OK = {
+    "train:seed", "init.seed", "evaluate:init-seed", "quality_coef", "cov_coef", "min_z_m",
+}  # fmt: skip
 """Keys that take a negative value (seeds reduced modulo 2**32, coefficients)."""
 SWEEP_ZERO_OK = {
     "seed",
@@ -2422,6 +2424,7 @@ SWEEP_ZERO_OK = {
     "model.search_weight",
     "min_quality",
     "model.quality_coef",
+    "model.cov_coef",
     "model.pab_alpha",
     "model.beta_low",
     "search.peak_radius",
@@ -2594,7 +2597,7 @@ def sweep_cases(fx: Fixtures) -> list[tuple[str, str, str, list[str]]]:
             v = 10**12
         if tp != "tuple":
             return str(v)
-        n = 3 if key.endswith(("quality_coef", "offset_scale", "strides", "channels")) else 2
+        n = 3 if key.endswith(("quality_coef", "cov_coef", "offset_scale", "strides", "channels")) else 2
         return "[" + ",".join([str(v)] * n) + "]"
 
     def argv(command: str, *extra: str) -> list[str]:

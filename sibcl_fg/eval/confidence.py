@@ -7,6 +7,9 @@
   a chi-square law with 3 degrees of freedom (median 2.37, mean 3).
 * :func:`fit_cov_scale`: the factor ``s`` on ``P`` that brings the median NEES of the kept
   fixes to the chi-square median (a robust calibration; the mean is ruled by the lost fixes).
+* :func:`fit_cov_coef`: the heteroscedastic factor ``exp(c0 + c1 logit(peak mass) + c2 cost)``
+  on ``P`` by a Student-t likelihood of the errors (robust to lost fixes), its median NEES then
+  brought to the chi-square median (``ModelConfig.cov_coef``).
 * :func:`reliability_table`: fixes binned by predicted position sigma, with the measured RMS
   and median position error per bin (a calibrated sigma lies on the diagonal).
 * :func:`confidence_report`: all of it for per-frame records of ``sibcl-fg evaluate``.
@@ -75,6 +78,54 @@ def fit_cov_scale(err: Any, cov: Any, target: float = CHI2_3_MEDIAN) -> float | 
         return None
     med = float(np.median(v))
     return med / target if med > 0 else None
+
+
+COV_FIT_NU = 3.0
+"""Degrees of freedom of the Student-t law :func:`fit_cov_coef` fits (heavy tails: lost fixes
+count, but do not rule the fit)."""
+
+
+def cov_features(mass: Any, cost: Any) -> np.ndarray:
+    """(N, 3) ``[1, logit(peak mass), cost per point]`` (``ModelConfig.cov_coef``'s features;
+    a missing mass counts as logit 0, as the model drops the term without a search)."""
+    p = np.clip(np.asarray(mass, np.float64), 1e-6, 1 - 1e-6)
+    lp = np.nan_to_num(np.log(p / (1 - p)), nan=0.0)
+    c = np.nan_to_num(np.asarray(cost, np.float64), nan=0.0, posinf=1e3, neginf=0.0)
+    return np.stack([np.ones_like(lp), lp, c], 1)
+
+
+def fit_cov_coef(
+    err: Any, cov: Any, features: Any, nu: float = COV_FIT_NU, target: float = CHI2_3_MEDIAN
+) -> np.ndarray | None:
+    """``(c0, c1, c2)`` with ``P_k exp(features_k . c)`` the covariance of error k: maximises
+    the Student-t (``nu`` dof, 3-D) likelihood ``3/2 h + (nu + 3)/2 log(1 + m2 e^-h / nu)``
+    over the frames with a finite NEES ``m2`` (``h = features . c``), then shifts ``c0`` so
+    that the median NEES is ``target``. None with fewer than 10 such frames."""
+    import torch
+
+    m2 = nees(err, cov)
+    X = np.asarray(features, np.float64)
+    ok = np.isfinite(m2) & np.isfinite(X).all(1)
+    if ok.sum() < 10:
+        return None
+    # cost per point is ~1e-2: scale the columns so that one step size suits all three
+    scale = np.maximum(np.abs(X[ok]).max(0), 1e-12)
+    m2_t = torch.tensor(np.maximum(m2[ok], 1e-12))
+    X_t = torch.tensor(X[ok] / scale)
+    b = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.LBFGS([b], max_iter=500, line_search_fn="strong_wolfe")
+
+    def closure() -> torch.Tensor:
+        opt.zero_grad()
+        h = X_t @ b
+        loss = (1.5 * h + 0.5 * (nu + 3) * torch.log1p(m2_t * torch.exp(-h) / nu)).mean()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    c = b.detach().numpy() / scale
+    c[0] += math.log(float(np.median(m2[ok] * np.exp(-(X[ok] @ c)))) / target)
+    return c
 
 
 def reliability_table(
@@ -173,6 +224,8 @@ __all__ = [
     "GOOD_FIX_M",
     "auc",
     "confidence_report",
+    "cov_features",
+    "fit_cov_coef",
     "fit_cov_scale",
     "kept_fixes",
     "nees",

@@ -64,6 +64,8 @@ MODES = ("search", "lm")
 ``lm``: the paper's LM from the prior over all levels."""
 NORM_STATS = ("running", "batch")
 """BatchNorm outside training (``ModelConfig.norm_stats``)."""
+COV_LOG_FACTOR_MAX = 12.0
+"""Bound of the exponent of ``ModelConfig.cov_coef``'s factor (e^12 ~ 1.6e5)."""
 
 
 @dataclass
@@ -85,6 +87,11 @@ class ModelConfig:
     # quality = sigmoid(q0 + q1 logit(search peak mass) + q2 cost per point) (fitted on the
     # validation towns by scripts/fit_quality.py; the default is the peak mass itself)
     quality_coef: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    # the fix covariance is the LM's (inverse Hessian) times exp(c0 + c1 logit(search peak
+    # mass) + c2 cost per point): the Hessian alone does not rank good and bad fixes (held-out
+    # AUC 0.49), the same two features do (fitted on the validation towns by
+    # scripts/fit_fix_cov.py; the default leaves the LM's covariance as it is)
+    cov_coef: tuple[float, float, float] = (0.0, 0.0, 0.0)
     pab: bool = True  # the pose-aware branch loss
     pab_alpha: float = 10.0
     beta_low: float = 10.0  # px, mean reprojection distance at the prior: below -> beta = 0
@@ -135,6 +142,11 @@ class ModelConfig:
         check_range("contrast_weight", self.contrast_weight, ge=0)
         check_range("contrast_points", self.contrast_points, ge=2, le=100000)
         check_range("contrast_tau", self.contrast_tau, gt=0)
+        for name in ("quality_coef", "cov_coef"):
+            coef = tuple(float(c) for c in getattr(self, name))
+            if len(coef) != 3 or not all(math.isfinite(c) for c in coef):
+                raise ConfigError(f"{name}: expected 3 finite numbers, got {list(coef)}")
+            setattr(self, name, coef)
         if self.norm_stats not in NORM_STATS:
             raise ConfigError(
                 f"norm_stats: expected one of {list(NORM_STATS)}, got {self.norm_stats!r}"
@@ -367,7 +379,7 @@ class SIBCLModel(nn.Module):
         return {
             "pose": res.pose,
             "failed": failed,
-            "covariance": res.covariance,
+            "covariance": res.covariance * self.cov_factor(features)[:, None, None],
             "quality": quality,
             **features,
             "cost": res.cost,
@@ -464,6 +476,19 @@ class SIBCLModel(nn.Module):
         p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
         cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
         return torch.sigmoid(q0 + q1 * torch.logit(p) + q2 * cost)
+
+    def cov_factor(self, f: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B,) the factor ``exp(c0 + c1 logit(peak mass) + c2 cost per point)`` of
+        ``cfg.cov_coef`` that scales the LM's covariance (the peak-mass term drops out without a
+        search; the exponent is clamped to +-COV_LOG_FACTOR_MAX)."""
+        c0, c1, c2 = (float(c) for c in self.cfg.cov_coef)
+        if c0 == c1 == c2 == 0.0:
+            return torch.ones_like(f["cost_mean"])
+        p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
+        mass_term = torch.nan_to_num(c1 * torch.logit(p), nan=0.0)
+        cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
+        h = (c0 + mass_term + c2 * cost).clamp(-COV_LOG_FACTOR_MAX, COV_LOG_FACTOR_MAX)
+        return torch.exp(h)
 
     @torch.no_grad()
     def predict(

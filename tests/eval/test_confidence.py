@@ -11,6 +11,8 @@ from sibcl_fg.eval.confidence import (
     CHI2_3_MEDIAN,
     auc,
     confidence_report,
+    cov_features,
+    fit_cov_coef,
     fit_cov_scale,
     kept_fixes,
     nees,
@@ -85,3 +87,28 @@ def test_read_run_names_the_missing_file_or_column(tmp_path) -> None:
     assert len(read_run(tmp_path, need=("east_m",))) == 1
     with pytest.raises(DataError, match="no peak_mass column"):
         read_run(tmp_path, need=("peak_mass",))
+
+
+def test_fit_cov_coef_recovers_a_heteroscedastic_factor() -> None:
+    """Errors drawn with covariance P exp(x . c): the fit finds c1, c2 back (c0 then sets the
+    median NEES to the chi-square median), and the fitted covariance ranks the fixes, where
+    P alone does not; a few gross outliers (lost fixes) do not pull it far."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    mass = rng.uniform(0.02, 0.9, n)
+    cost = rng.uniform(0.0, 0.02, n)
+    X = cov_features(mass, cost)
+    c_true = np.array([-1.0, -0.8, 60.0])
+    P = np.broadcast_to(np.diag([0.04, 0.09, 1e-4]), (n, 3, 3))
+    f = np.exp(X @ c_true)
+    err = rng.standard_normal((n, 3)) * np.sqrt(np.diagonal(P, axis1=1, axis2=2) * f[:, None])
+    err[:60, :2] += 20.0  # 2 % lost fixes
+    c = fit_cov_coef(err, P, X)
+    assert c is not None
+    assert abs(c[1] - c_true[1]) < 0.1 and abs(c[2] - c_true[2]) < 8.0
+    v = nees(err, P * np.exp(X @ c)[:, None, None])
+    assert abs(np.median(v) - CHI2_3_MEDIAN) < 1e-6
+    good = np.hypot(err[:, 0], err[:, 1]) < 0.3
+    sigma_fit = np.sqrt(0.13 * np.exp(X @ c))
+    assert auc(-np.full(n, 0.36), good) == 0.5 and auc(-sigma_fit, good) > 0.7
+    assert fit_cov_coef(err[:5], P[:5], X[:5]) is None

@@ -386,3 +386,28 @@ def test_norm_stats_batch_normalises_each_view_by_its_own_statistics() -> None:
         assert torch.equal(m.running_var, v)
     batch.train()  # training updates them again
     assert all(m.momentum == 0.1 for m in bns)
+
+
+def test_cov_coef_scales_the_lm_covariance_by_the_fitted_factor() -> None:
+    """cov_coef (c0, c1, c2): the fix covariance is the LM's times exp(c0 + c1 logit(peak
+    mass) + c2 cost per point), the pose untouched; (0, 0, 0) leaves it as it is; a coefficient
+    that is not a finite number is refused."""
+    torch.manual_seed(0)
+    batch = collate_samples([make_sample(seed=0), make_sample(seed=1)])
+    base = SIBCLModel(ModelConfig(**SEARCH))
+    base.eval()
+    coef = (math.log(4.0), -0.5, 300.0)
+    scaled = SIBCLModel(ModelConfig(**SEARCH, cov_coef=coef))
+    scaled.load_state_dict(base.state_dict())
+    scaled.eval()
+    a, b = base.predict(batch), scaled.predict(batch)
+    torch.testing.assert_close(a["pose"], b["pose"])
+    p = a["peak_mass"].double().clamp(1e-6, 1 - 1e-6)
+    factor = torch.exp(coef[0] + coef[1] * torch.logit(p) + coef[2] * a["cost_mean"].double())
+    assert bool((factor != 1).all())
+    torch.testing.assert_close(b["covariance"].double(),
+                               a["covariance"].double() * factor[:, None, None],
+                               rtol=1e-5, atol=0)  # fmt: skip
+    for bad in ((1.0, float("nan"), 0.0), (1.0, 2.0)):
+        with pytest.raises(ConfigError, match="cov_coef: expected 3 finite numbers"):
+            ModelConfig(**SEARCH, cov_coef=bad)
