@@ -5,9 +5,9 @@ per odometry step and one robust ``gtsam.PriorFactorPose2`` per accepted satelli
 missing odometry step is bridged with a constant-velocity increment (the last valid step's
 twist scaled by the time ratio, zero motion when there is none yet) with the wide
 ``cv_sigma_*`` noise. Each fix is gated against the prediction; a frame may offer alternative
-fixes (the search's other modes), of which the one nearest the prediction is used, and a lost
-estimate re-localizes only on a fix that earlier gated fixes, carried by the odometry, agree
-with.
+fixes (the search's other modes): the first is used unless it fails the gate, then the one
+nearest the prediction; a lost estimate re-localizes only on a fix that earlier gated fixes,
+carried by the odometry, agree with.
 
 Covariances in and out are "world" covariances over (east_m, north_m, yaw_rad); gtsam's own
 are over the body tangent, converted with :mod:`sibcl_fg.fusion.noise`.
@@ -244,7 +244,12 @@ class OnlineSmoother:
             )
         m2 = np.array([math.inf if c is None else self._mahalanobis2(*c) for c in cands])
         m2 = np.where(np.isfinite(m2), m2, math.inf)
-        best = int(np.argmin(m2))
+        gating = position_sigma_m(self._pred_cov_world) <= fcfg.gate_max_sigma_m
+        # the search's best mode unless the prediction rules it out: an alternative only
+        # replaces it when it fails the gate (the nearest one to a vague prediction, frame 0's
+        # box prior, is no better than any other)
+        first_ok = cands[0] is not None and (not gating or m2[0] <= fcfg.gate_chi2)
+        best = 0 if first_ok else int(np.argmin(m2))
         if not math.isfinite(m2[best]):
             return FixDecision(False, "non_finite", math.nan), None, None
         T_fix, C_fix = cands[best]
@@ -256,7 +261,6 @@ class OnlineSmoother:
             self._confirmed = True
             self._gated.clear()
             return FixDecision(True, "used", float(m2[chosen]), chosen), *cands[chosen]
-        gating = position_sigma_m(self._pred_cov_world) <= fcfg.gate_max_sigma_m
         if not gating or m2[best] <= fcfg.gate_chi2:
             self._relocalize = False
             self._gated.clear()
@@ -325,8 +329,9 @@ class OnlineSmoother:
         ``cov_too_large`` (after :func:`fix_covariance`), ``gate`` (Mahalanobis^2 of fix -
         prediction under C_pred + C_fix above ``gate_chi2``, unless the predicted position sigma
         exceeds ``gate_max_sigma_m``). ``alternatives``: the other modes of the frame's search,
-        poses (K, 3) and world covariances (K, 3, 3); the candidate nearest the prediction is
-        gated and used (``FixDecision.hypothesis``). Once ``fix.gate_reset_after`` fixes in a
+        poses (K, 3) and world covariances (K, 3, 3); the first fix is used when it passes the
+        gate, else the candidate nearest the prediction is gated and used
+        (``FixDecision.hypothesis``). Once ``fix.gate_reset_after`` fixes in a
         row were gated, a candidate re-localizes the estimate only when enough of the gated
         fixes before it agree with it (``hypotheses.relocalize_min_support``). Call once after
         every :meth:`predict`.

@@ -74,6 +74,14 @@ def test_online_uses_the_candidate_nearest_the_prediction():
     dec = sm.correct(far, cov, alternatives=(np.array([[0.1, -0.1, 0.0]]), cov[None]))
     assert dec.used and dec.hypothesis == 1
     assert np.hypot(*sm.estimate()[0][:2]) < 0.2
+    # a vague prediction (frame 0's +-10 m box) rules no mode out: the search's best mode is
+    # used, not the alternative that happens to lie nearer the prior's centre
+    box = np.diag([33.0, 33.0, math.radians(17.0) ** 2])
+    sm = OnlineSmoother(cfg, np.zeros(3), box)
+    best, alt = np.array([6.0, -4.0, 0.05]), np.array([[1.0, 1.0, 0.0]])
+    dec = sm.correct(best, cov, alternatives=(alt, cov[None]))
+    assert dec.used and dec.hypothesis == 0
+    np.testing.assert_allclose(sm.estimate()[0][:2], best[:2], atol=0.1)
 
 
 def test_relocalization_needs_fixes_that_agree():
