@@ -2597,7 +2597,8 @@ def sweep_cases(fx: Fixtures) -> list[tuple[str, str, str, list[str]]]:
             v = 10**12
         if tp != "tuple":
             return str(v)
-        n = 3 if key.endswith(("quality_coef", "cov_coef", "offset_scale", "strides", "channels")) else 2
+        three = ("quality_coef", "cov_coef", "offset_scale", "strides", "channels")
+        n = 3 if key.endswith(three) else 2
         return "[" + ",".join([str(v)] * n) + "]"
 
     def argv(command: str, *extra: str) -> list[str]:

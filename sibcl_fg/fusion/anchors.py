@@ -89,14 +89,20 @@ def anchors_refute(
 
 
 def restart_pose(
-    ests: np.ndarray, anchors: np.ndarray, support: np.ndarray, cov_newest: np.ndarray
+    ests: np.ndarray,
+    anchors: np.ndarray,
+    support: np.ndarray,
+    cov_newest: np.ndarray,
+    min_sigma_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Where to restart a refuted loop: the anchors of the ``support`` (mask (M,)), each carried
     to the newest frame by the motion between their estimates (the loop's odometry), pooled.
     Position: the median of the carried anchors, yaw: their circular mean; covariance: the
     newest anchor's (3, 3) plus the spread of the carried anchors about the pooled pose, so
     the restart is as sure as the anchors agree (one imprecise newest anchor no longer
-    decides where the loop restarts)."""
+    decides where the loop restarts), its position sigmas at least ``min_sigma_m`` (m; the
+    anchors only had to agree that well: anchors of nearby frames see the same scene and
+    may share one error, so their agreement is no proof of precision)."""
     ests, anchors = np.asarray(ests, float), np.asarray(anchors, float)
     idx = np.flatnonzero(np.asarray(support, bool))
     rel = between(ests[idx], np.broadcast_to(ests[-1], (len(idx), 3)))
@@ -107,7 +113,10 @@ def restart_pose(
     d = carried - pose
     d[:, 2] = wrap_rad(d[:, 2])
     spread = d.T @ d / max(len(idx) - 1, 1)
-    return pose, np.asarray(cov_newest, float) + spread
+    cov = np.asarray(cov_newest, float) + spread
+    w, V = np.linalg.eigh(cov[:2, :2])
+    cov[:2, :2] = (V * np.maximum(w, min_sigma_m**2)) @ V.T
+    return pose, cov
 
 
 __all__ = [

@@ -93,7 +93,8 @@ class SmoothConfig:
     # online: among the latest 2 N anchors, N that disagree with the estimate (Mahalanobis^2
     # over fusion.fix.gate_chi2) and agree with each other (one rigid correction within
     # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
-    # estimate, restart the online smoother at the newest anchor (N; 0: never)
+    # estimate, restart the online smoother at them, pooled, with position sigmas of at
+    # least anchor_agree_m (N; 0: never)
     anchor_relocalize_after: int = 3
     anchor_agree_m: float = 3.0  # m
     anchor_agree_deg: float = 5.0  # deg

@@ -513,7 +513,7 @@ class SequentialLocalizer:
         support = refuting_anchors(ests, anchors, np.array([r.anchor_m2 > gate for r in recent]),
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
-            pose, cov = restart_pose(ests, anchors, support, C_anchor)
+            pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_agree_m)
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
                         "restarting it at them", rec.name, int(support.sum()),
                         float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip

@@ -86,6 +86,11 @@ def test_the_restart_pools_the_refuting_anchors():
     pose, cov = restart_pose(ests, exact, np.ones(5, bool), C_newest)
     np.testing.assert_allclose(pose, T_gt[idx[-1]], atol=1e-9)
     np.testing.assert_allclose(cov, C_newest, atol=1e-12)
+    # a floor on the position sigmas (the anchors' agreement radius): yaw untouched
+    pose3, cov3 = restart_pose(ests, exact, np.ones(5, bool), C_newest, min_sigma_m=3.0)
+    np.testing.assert_allclose(pose3, pose)
+    np.testing.assert_allclose(np.linalg.eigvalsh(cov3[:2, :2]), [9.0, 9.0])
+    assert cov3[2, 2] == C_newest[2, 2]
     # no refutation: None, and anchors_refute says False
     assert refuting_anchors(ests, exact, np.zeros(5, bool), 3.0, 5.0, 3) is None
 
