@@ -5,9 +5,9 @@ per odometry step and one robust ``gtsam.PriorFactorPose2`` per accepted satelli
 missing odometry step is bridged with a constant-velocity increment (the last valid step's
 twist scaled by the time ratio, zero motion when there is none yet) with the wide
 ``cv_sigma_*`` noise. Each fix is gated against the prediction; a frame may offer alternative
-fixes (the search's other modes): the first is used unless it fails the gate, then the one
-nearest the prediction; a lost estimate re-localizes only on a fix that earlier gated fixes,
-carried by the odometry, agree with.
+fixes (the search's other modes): the one nearest the prediction is used (at a vague
+prediction the first, unless it fails the gate); a lost estimate re-localizes only on a fix
+that earlier gated fixes, carried by the odometry, agree with.
 
 Covariances in and out are "world" covariances over (east_m, north_m, yaw_rad); gtsam's own
 are over the body tangent, converted with :mod:`sibcl_fg.fusion.noise`.
@@ -47,6 +47,10 @@ from .noise import (
 from .se2 import adjoint, between, compose, inverse, wrap_rad
 
 log = logging.getLogger(__name__)
+
+VAGUE_PREDICTION_SIGMA_M = 2.0
+"""m: above this predicted position sigma the first fix is preferred to the alternatives (the
+nearest candidate is chosen below it)."""
 
 FIX_REASONS = ("used", "failed", "no_fix", "low_quality", "cov_too_large", "gate", "non_finite")
 
@@ -244,11 +248,12 @@ class OnlineSmoother:
             )
         m2 = np.array([math.inf if c is None else self._mahalanobis2(*c) for c in cands])
         m2 = np.where(np.isfinite(m2), m2, math.inf)
-        gating = position_sigma_m(self._pred_cov_world) <= fcfg.gate_max_sigma_m
-        # the search's best mode unless the prediction rules it out: an alternative only
-        # replaces it when it fails the gate (the nearest one to a vague prediction, frame 0's
-        # box prior, is no better than any other)
-        first_ok = cands[0] is not None and (not gating or m2[0] <= fcfg.gate_chi2)
+        pred_sigma_m = position_sigma_m(self._pred_cov_world)
+        gating = pred_sigma_m <= fcfg.gate_max_sigma_m
+        # at a vague prediction (frame 0's box prior) the candidate nearest it is no better
+        # than any other: the search's best mode, unless the gate rules it out
+        vague = pred_sigma_m > VAGUE_PREDICTION_SIGMA_M
+        first_ok = cands[0] is not None and vague and (not gating or m2[0] <= fcfg.gate_chi2)
         best = 0 if first_ok else int(np.argmin(m2))
         if not math.isfinite(m2[best]):
             return FixDecision(False, "non_finite", math.nan), None, None
@@ -329,12 +334,12 @@ class OnlineSmoother:
         ``cov_too_large`` (after :func:`fix_covariance`), ``gate`` (Mahalanobis^2 of fix -
         prediction under C_pred + C_fix above ``gate_chi2``, unless the predicted position sigma
         exceeds ``gate_max_sigma_m``). ``alternatives``: the other modes of the frame's search,
-        poses (K, 3) and world covariances (K, 3, 3); the first fix is used when it passes the
-        gate, else the candidate nearest the prediction is gated and used
-        (``FixDecision.hypothesis``). Once ``fix.gate_reset_after`` fixes in a
-        row were gated, a candidate re-localizes the estimate only when enough of the gated
-        fixes before it agree with it (``hypotheses.relocalize_min_support``). Call once after
-        every :meth:`predict`.
+        poses (K, 3) and world covariances (K, 3, 3); the candidate nearest the prediction is
+        gated and used (``FixDecision.hypothesis``), but at a prediction vaguer than
+        :data:`VAGUE_PREDICTION_SIGMA_M` the first fix when it passes the gate. Once
+        ``fix.gate_reset_after`` fixes in a row were gated, a candidate re-localizes the
+        estimate only when enough of the gated fixes before it agree with it
+        (``hypotheses.relocalize_min_support``). Call once after every :meth:`predict`.
         """
         if not self._pending:
             raise RuntimeError("correct() called without a predict() before it")
