@@ -104,8 +104,10 @@ def _complete(out: Path) -> bool:
 
 # the causal batch at every frame, with the fixes of the tiny model used and a gate so tight
 # that the batch refutes the online estimate: restarts at frames 3 and 4 (2: the batch falls
-# back to the odometry, the online estimate's own), the first of them replayed on the resume
-REBATCH = ("rebatch_every_frames=1", "fusion.fix.gate_chi2=1e-9", "fusion.fix.max_sigma_m=1e4")
+# back to the odometry, the online estimate's own), the first of them replayed on the resume;
+# no warm-up anchors, whose restarts would come first on these five frames
+REBATCH = ("rebatch_every_frames=1", "fusion.fix.gate_chi2=1e-9", "fusion.fix.max_sigma_m=1e4",
+           "anchor_warmup_frames=0")  # fmt: skip
 
 
 @pytest.mark.parametrize(("mode", "extra"), [("offline", ()), ("single", ()),
