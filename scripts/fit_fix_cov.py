@@ -23,12 +23,12 @@ from sibcl_fg.errors import DataError
 from sibcl_fg.eval.confidence import (
     GOOD_FIX_M,
     auc,
-    cov_features,
     fit_cov_coef,
     kept_fixes,
     nees,
     record_column,
     record_errors,
+    score_features,
 )
 from sibcl_fg.eval.per_frame import read_run
 
@@ -38,7 +38,7 @@ def load(run: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     rows = read_run(run, need=("peak_mass", "cost_mean"))
     rows = [r for r, k in zip(rows, kept_fixes(rows), strict=True) if k]
     err, cov = record_errors(rows)
-    X = cov_features(record_column(rows, "peak_mass"), record_column(rows, "cost_mean"))
+    X = score_features(record_column(rows, "peak_mass"), record_column(rows, "cost_mean"))
     return err, cov, X
 
 

@@ -20,17 +20,13 @@ from pathlib import Path
 import numpy as np
 
 from sibcl_fg.errors import DataError
-from sibcl_fg.eval.confidence import GOOD_FIX_M, auc, record_column
+from sibcl_fg.eval.confidence import GOOD_FIX_M, auc, record_column, score_features
 from sibcl_fg.eval.per_frame import read_run
 
 
 def features(rows: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) design matrix [1, logit(mass), cost] and (N,) good-fix labels."""
-    mass = record_column(rows, "peak_mass")
-    cost = record_column(rows, "cost_mean")
-    p = np.clip(np.nan_to_num(mass, nan=0.5), 1e-6, 1 - 1e-6)
-    c = np.nan_to_num(cost, nan=0.0, posinf=1e3)
-    X = np.stack([np.ones_like(p), np.log(p / (1 - p)), c], 1)
+    X = score_features(record_column(rows, "peak_mass"), record_column(rows, "cost_mean"))
     e = np.array([np.hypot(r["east_m"], r["north_m"]) for r in rows])
     return X, e < GOOD_FIX_M
 

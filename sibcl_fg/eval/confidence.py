@@ -85,9 +85,11 @@ COV_FIT_NU = 3.0
 count, but do not rule the fit)."""
 
 
-def cov_features(mass: Any, cost: Any) -> np.ndarray:
-    """(N, 3) ``[1, logit(peak mass), cost per point]`` (``ModelConfig.cov_coef``'s features;
-    a missing mass counts as logit 0, as the model drops the term without a search)."""
+def score_features(mass: Any, cost: Any) -> np.ndarray:
+    """(N, 3) ``[1, logit(peak mass), cost per point]``: the features of the fix quality
+    (``ModelConfig.quality_coef``, ``scripts/fit_quality.py``) and of the covariance factor
+    (``cov_coef``); a missing mass counts as logit 0, as the model drops the term without a
+    search."""
     p = np.clip(np.asarray(mass, np.float64), 1e-6, 1 - 1e-6)
     lp = np.nan_to_num(np.log(p / (1 - p)), nan=0.0)
     c = np.nan_to_num(np.asarray(cost, np.float64), nan=0.0, posinf=1e3, neginf=0.0)
@@ -224,10 +226,10 @@ __all__ = [
     "GOOD_FIX_M",
     "auc",
     "confidence_report",
-    "cov_features",
     "fit_cov_coef",
     "fit_cov_scale",
     "kept_fixes",
+    "score_features",
     "nees",
     "record_column",
     "record_errors",

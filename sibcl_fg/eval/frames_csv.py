@@ -45,6 +45,9 @@ ANCHOR_COLUMNS = (
 online prediction, whether the online smoother restarted at it, the candidate the online
 fusion used): read when present, NaN otherwise, so older tables still read."""
 
+WRITTEN_COLUMNS = FRAMES_COLUMNS + ANCHOR_COLUMNS
+"""The columns ``frames.csv`` is written with, in order."""
+
 TEXT_COLUMNS = ("frame", "fix_status")
 """The columns read as strings; every other one is a number (an empty cell reads as NaN)."""
 
@@ -94,9 +97,9 @@ def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
                 f"{path}: line {line} has {len(cells)} fields, the header {len(header)} "
                 "(a row cut short: the run was killed while writing?)"
             )
-    pos = {c: header.index(c) for c in FRAMES_COLUMNS + ANCHOR_COLUMNS if c in header}
+    pos = {c: header.index(c) for c in WRITTEN_COLUMNS if c in header}
     out: dict[str, np.ndarray] = {}
-    for c in FRAMES_COLUMNS + ANCHOR_COLUMNS:
+    for c in WRITTEN_COLUMNS:
         if c not in pos:
             out[c] = np.full(len(rows), np.nan)
             continue
@@ -117,4 +120,4 @@ def read_frames_csv(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-__all__ = ["ANCHOR_COLUMNS", "FRAMES_COLUMNS", "TEXT_COLUMNS", "read_frames_csv"]
+__all__ = ["ANCHOR_COLUMNS", "FRAMES_COLUMNS", "TEXT_COLUMNS", "WRITTEN_COLUMNS", "read_frames_csv"]

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .noise import nees
+from .noise import floor_position_cov, nees
 from .se2 import between, compose, inverse, wrap_rad
 
 
@@ -76,18 +76,6 @@ def refuting_anchors(
     return support if n_support >= min_support and 2 * against < n_support else None
 
 
-def anchors_refute(
-    ests: np.ndarray,
-    anchors: np.ndarray,
-    disagree: np.ndarray,
-    agree_m: float,
-    agree_deg: float,
-    min_support: int,
-) -> bool:
-    """True when the anchors refute the estimates (:func:`refuting_anchors`)."""
-    return refuting_anchors(ests, anchors, disagree, agree_m, agree_deg, min_support) is not None
-
-
 def restart_pose(
     ests: np.ndarray,
     anchors: np.ndarray,
@@ -113,14 +101,10 @@ def restart_pose(
     d = carried - pose
     d[:, 2] = wrap_rad(d[:, 2])
     spread = d.T @ d / max(len(idx) - 1, 1)
-    cov = np.asarray(cov_newest, float) + spread
-    w, V = np.linalg.eigh(cov[:2, :2])
-    cov[:2, :2] = (V * np.maximum(w, min_sigma_m**2)) @ V.T
-    return pose, cov
+    return pose, floor_position_cov(np.asarray(cov_newest, float) + spread, min_sigma_m)
 
 
 __all__ = [
-    "anchors_refute",
     "fix_cost",
     "mahalanobis2",
     "refuting_anchors",

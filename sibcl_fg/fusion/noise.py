@@ -108,6 +108,16 @@ def position_sigma_m(cov: np.ndarray) -> np.ndarray:
     return np.where(finite, np.sqrt(np.maximum(top, 0.0)), np.nan)
 
 
+def floor_position_cov(cov: np.ndarray, min_sigma_m: float) -> np.ndarray:
+    """Copy of covariances (..., 3, 3) whose position block has its eigenvalues floored at
+    ``min_sigma_m**2`` (the eigenvectors kept; raising a block in the Loewner order)."""
+    out = np.array(cov, dtype=float)
+    w, V = np.linalg.eigh(out[..., :2, :2])
+    w = np.maximum(w, min_sigma_m**2)
+    out[..., :2, :2] = (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return out
+
+
 def fix_covariance(cov_solver_world: np.ndarray, cfg: FixConfig) -> np.ndarray:
     """Covariance (..., 3, 3) (world) a fix enters the graph with.
 
@@ -122,10 +132,7 @@ def fix_covariance(cov_solver_world: np.ndarray, cfg: FixConfig) -> np.ndarray:
         raise ValueError(f"cov_solver_world must have shape (..., 3, 3), got {C.shape}")
     C = 0.5 * (C + np.swapaxes(C, -1, -2))
     finite = np.isfinite(C).all((-1, -2))
-    out = np.where(finite[..., None, None], C, np.eye(3))
-    w, V = np.linalg.eigh(out[..., :2, :2])
-    w = np.maximum(w, cfg.min_sigma_m**2)
-    out[..., :2, :2] = (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+    out = floor_position_cov(np.where(finite[..., None, None], C, np.eye(3)), cfg.min_sigma_m)
     out[..., 2, 2] = np.maximum(out[..., 2, 2], math.radians(cfg.min_sigma_yaw_deg) ** 2)
     not_psd = np.linalg.eigvalsh(out)[..., 0] <= 0.0
     out[..., :2, 2] = np.where(not_psd[..., None], 0.0, out[..., :2, 2])

@@ -468,14 +468,22 @@ class SIBCLModel(nn.Module):
             mass = search.peak_mass.to(res.pose.dtype)
         return {"peak_mass": mass, "cost_mean": cost_mean.to(res.pose.dtype)}
 
+    @staticmethod
+    def _score_terms(f: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,) each: logit of the clamped peak mass (NaN without a search) and the cost per
+        point with non-finite values made finite, the terms of :meth:`quality` and
+        :meth:`cov_factor` (``eval.confidence.score_features`` is their numpy twin)."""
+        logit_mass = torch.logit(f["peak_mass"].clamp(1e-6, 1 - 1e-6))
+        cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
+        return logit_mass, cost
+
     def quality(self, f: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B,) in [0, 1]: ``sigmoid(q0 + q1 logit(peak mass) + q2 cost per point)`` of
         :meth:`quality_features` with ``cfg.quality_coef`` (the peak mass itself by default).
         The paper's mode has no search, hence no such score: ``forward`` gives 1 there."""
         q0, q1, q2 = (float(c) for c in self.cfg.quality_coef)
-        p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
-        cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
-        return torch.sigmoid(q0 + q1 * torch.logit(p) + q2 * cost)
+        logit_mass, cost = self._score_terms(f)
+        return torch.sigmoid(q0 + q1 * logit_mass + q2 * cost)
 
     def cov_factor(self, f: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B,) the factor ``exp(c0 + c1 logit(peak mass) + c2 cost per point)`` of
@@ -484,9 +492,8 @@ class SIBCLModel(nn.Module):
         c0, c1, c2 = (float(c) for c in self.cfg.cov_coef)
         if c0 == c1 == c2 == 0.0:
             return torch.ones_like(f["cost_mean"])
-        p = f["peak_mass"].clamp(1e-6, 1 - 1e-6)
-        mass_term = torch.nan_to_num(c1 * torch.logit(p), nan=0.0)
-        cost = torch.nan_to_num(f["cost_mean"], nan=0.0, posinf=1e3, neginf=0.0)
+        logit_mass, cost = self._score_terms(f)
+        mass_term = torch.nan_to_num(c1 * logit_mass, nan=0.0)
         h = (c0 + mass_term + c2 * cost).clamp(-COV_LOG_FACTOR_MAX, COV_LOG_FACTOR_MAX)
         return torch.exp(h)
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from sibcl_fg.eval.frames_csv import ANCHOR_COLUMNS, FRAMES_COLUMNS, read_frames_csv
+from sibcl_fg.eval.frames_csv import FRAMES_COLUMNS, WRITTEN_COLUMNS, read_frames_csv
 from sibcl_fg.eval.run_metrics import planar_errors
 from sibcl_fg.eval.trajectory import distance_travelled
 from sibcl_fg.geometry.geodesy import LocalFrame
@@ -177,12 +177,9 @@ def write_table(path: str | Path, columns: Sequence[str], rows: Sequence[dict[st
     return write_csv(path, columns, ([cell(r.get(c)) for c in columns] for r in rows))
 
 
-FRAMES_WRITTEN = FRAMES_COLUMNS + ANCHOR_COLUMNS
-"""The columns ``frames.csv`` is written with."""
-
 __all__ = [
     "FRAMES_COLUMNS",
-    "FRAMES_WRITTEN",
+    "WRITTEN_COLUMNS",
     "TRAJECTORY_COLUMNS",
     "FrameRecord",
     "cell",

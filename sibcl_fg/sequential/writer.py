@@ -24,8 +24,8 @@ from sibcl_fg.geometry.pose import Pose
 from sibcl_fg.io import atomic_write_text
 
 from .records import (
-    FRAMES_WRITTEN,
     TRAJECTORY_COLUMNS,
+    WRITTEN_COLUMNS,
     FrameRecord,
     frames_rows,
     stack,
@@ -56,7 +56,7 @@ def write_outputs(result: SmoothResult) -> None:
     est = stack(records, "est")
     online = result.online if result.online is not None else np.full_like(est, np.nan)
     write_table(out / "trajectory.csv", TRAJECTORY_COLUMNS, trajectory_rows(records, result.frame))
-    write_table(out / "frames.csv", FRAMES_WRITTEN, frames_rows(records, online))
+    write_table(out / "frames.csv", WRITTEN_COLUMNS, frames_rows(records, online))
     for name, poses in (("trajectory", est), ("trajectory_gt", stack(records, "gt"))):
         write_camera_poses(out, name, poses, records, result.T_cam2imu)
     text = json.dumps(result.summary, indent=2, default=float) + "\n"

@@ -11,12 +11,12 @@ from sibcl_fg.eval.confidence import (
     CHI2_3_MEDIAN,
     auc,
     confidence_report,
-    cov_features,
     fit_cov_coef,
     fit_cov_scale,
     kept_fixes,
     nees,
     reliability_table,
+    score_features,
 )
 from sibcl_fg.eval.metrics import bootstrap_ci, metrics_dict, signed_stats
 from sibcl_fg.eval.per_frame import CSV_COLUMNS, per_frame_csv, read_run
@@ -97,7 +97,7 @@ def test_fit_cov_coef_recovers_a_heteroscedastic_factor() -> None:
     n = 3000
     mass = rng.uniform(0.02, 0.9, n)
     cost = rng.uniform(0.0, 0.02, n)
-    X = cov_features(mass, cost)
+    X = score_features(mass, cost)
     c_true = np.array([-1.0, -0.8, 60.0])
     P = np.broadcast_to(np.diag([0.04, 0.09, 1e-4]), (n, 3, 3))
     f = np.exp(X @ c_true)

@@ -9,7 +9,6 @@ import math
 import numpy as np
 
 from sibcl_fg.fusion.anchors import (
-    anchors_refute,
     mahalanobis2,
     refuting_anchors,
     restart_pose,
@@ -31,20 +30,22 @@ def test_a_rigidly_moved_loop_is_refuted_by_consistent_anchors():
     rng = np.random.default_rng(0)
     anchors = T_gt[idx] + rng.normal(0, [0.4, 0.4, 0.005], (3, 3))
     yes = np.ones(3, bool)
-    assert anchors_refute(ests, anchors, yes, agree_m=3.0, agree_deg=5.0, min_support=3)
+    assert (
+        refuting_anchors(ests, anchors, yes, agree_m=3.0, agree_deg=5.0, min_support=3) is not None
+    )
     # the correction is the inverse of the loop's error (up to the anchors' noise)
     C = world_correction(anchors[-1], ests[-1])
     np.testing.assert_allclose(_moved(ests, C)[:, :2], anchors[:, :2], atol=1.5)
     # one anchor agreeing with the loop: two support the correction, too few
-    assert not anchors_refute(ests, anchors, np.array([True, False, True]), 3.0, 5.0, 3)
+    assert refuting_anchors(ests, anchors, np.array([True, False, True]), 3.0, 5.0, 3) is None
     # the oldest anchor a gross outlier: no common correction
     bad = anchors.copy()
     bad[0, :2] += [15.0, 0.0]
-    assert not anchors_refute(ests, bad, yes, 3.0, 5.0, 3)
+    assert refuting_anchors(ests, bad, yes, 3.0, 5.0, 3) is None
     # scattered anchors (each wrong its own way) refute nothing
     scattered = anchors + np.array([[8.0, 0, 0], [0, -8.0, 0], [-8.0, 0, 0]])
-    assert not anchors_refute(ests, scattered, yes, 3.0, 5.0, 3)
-    assert not anchors_refute(ests[:0], anchors[:0], yes[:0], 3.0, 5.0, 3)
+    assert refuting_anchors(ests, scattered, yes, 3.0, 5.0, 3) is None
+    assert refuting_anchors(ests[:0], anchors[:0], yes[:0], 3.0, 5.0, 3) is None
 
 
 def test_a_repeated_block_does_not_outvote_a_window_that_agrees_with_the_loop():
@@ -57,9 +58,9 @@ def test_a_repeated_block_does_not_outvote_a_window_that_agrees_with_the_loop():
     anchors = T_gt[idx].copy()
     anchors[3:] = _moved(anchors[3:], np.array([10.0, 2.0, 0.0]))  # one wrong place
     disagree = np.array([False, False, False, True, True, True])
-    assert not anchors_refute(ests, anchors, disagree, 3.0, 5.0, 3)
+    assert refuting_anchors(ests, anchors, disagree, 3.0, 5.0, 3) is None
     # only one agreeing with the loop in the window: the three wrong ones carry it
-    assert anchors_refute(ests[2:], anchors[2:], disagree[2:], 3.0, 5.0, 3)
+    assert refuting_anchors(ests[2:], anchors[2:], disagree[2:], 3.0, 5.0, 3) is not None
 
 
 def test_the_restart_pools_the_refuting_anchors():
@@ -91,7 +92,7 @@ def test_the_restart_pools_the_refuting_anchors():
     np.testing.assert_allclose(pose3, pose)
     np.testing.assert_allclose(np.linalg.eigvalsh(cov3[:2, :2]), [9.0, 9.0])
     assert cov3[2, 2] == C_newest[2, 2]
-    # no refutation: None, and anchors_refute says False
+    # no refutation: None
     assert refuting_anchors(ests, exact, np.zeros(5, bool), 3.0, 5.0, 3) is None
 
 
