@@ -42,6 +42,7 @@ SMOOTH_BAD = [
     ("kiss.min_z_m=.inf", "kiss.min_z_m: must be >= -1000 and <= 1000 (or null), got inf"),
     ("fusion.fix.confirm_first=-1", "fusion.fix.confirm_first: must be >= 0 and <= 1000"),
     ("anchor_every_frames=-1", "anchor_every_frames: must be >= 0, got -1"),
+    ("anchor_warmup_frames=-1", "anchor_warmup_frames: must be >= 0 and <= 100000, got -1"),
     ("anchor_relocalize_after=5000", "anchor_relocalize_after: must be >= 0 and <= 1000"),
     ("anchor_agree_m=0", "anchor_agree_m: must be > 0 and <= 1000, got 0"),
     ("anchor_agree_deg=200", "anchor_agree_deg: must be > 0 and <= 180, got 200"),
