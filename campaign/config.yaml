@@ -41,6 +41,10 @@ model:
   - 0.0
   - 1.0
   - 0.0
+  cov_coef:
+  - 0.0
+  - 0.0
+  - 0.0
   pab: true
   pab_alpha: 10.0
   beta_low: 10.0
