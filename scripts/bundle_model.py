@@ -5,6 +5,7 @@ model weights, model config and training config, and writes next to it the train
 YAML and the given evaluation metrics.json files.
 
     python scripts/bundle_model.py outputs/train_default/best.pt [--eval NAME=metrics.json ...]
+        [--out-dir DIR]   (a candidate elsewhere, e.g. to run it in the loop before bundling)
 """
 
 from __future__ import annotations
@@ -30,6 +31,9 @@ def main() -> None:
     ap.add_argument("--eval", nargs="*", default=[], help="NAME=path/to/metrics.json")
     ap.add_argument("--name", default="sibcl_default")
     ap.add_argument(
+        "--out-dir", type=Path, default=ASSETS, help="folder (default: the package's assets)"
+    )
+    ap.add_argument(
         "--model",
         nargs="*",
         default=["solver.iterations=20"],
@@ -37,6 +41,8 @@ def main() -> None:
         "iterations a level; training used fewer)",
     )
     args = ap.parse_args()
+    if not args.out_dir.is_dir():
+        raise SystemExit(f"--out-dir {args.out_dir}: not a folder")
     ckpt = load_checkpoint(args.checkpoint)
     bundle = {k: v for k, v in ckpt.items() if k not in ("optimizer", "rng")}
     # the model config a user of the bundle gets (checked against the weights on load)
@@ -44,18 +50,19 @@ def main() -> None:
     bundle["extra"] = {**dict(bundle.get("extra") or {}), "bundled_from": str(args.checkpoint)}
     buf = io.BytesIO()
     torch.save(bundle, buf)
-    atomic_write_bytes(ASSETS / f"{args.name}.pt", buf.getvalue())
+    out = args.out_dir
+    atomic_write_bytes(out / f"{args.name}.pt", buf.getvalue())
     atomic_write_text(
-        ASSETS / f"{args.name}.yaml", yaml.safe_dump(bundle["train_config"], sort_keys=False)
+        out / f"{args.name}.yaml", yaml.safe_dump(bundle["train_config"], sort_keys=False)
     )
     evals = {}
     for item in args.eval:
         name, _, path = item.partition("=")
         evals[name] = json.loads(Path(path).read_text())
     meta = {"step": bundle["step"], "best_val": bundle["best_val"], "eval": evals}
-    atomic_write_text(ASSETS / f"{args.name}_eval.json", json.dumps(meta, indent=1))
-    size_mb = (ASSETS / f"{args.name}.pt").stat().st_size / 2**20
-    print(f"wrote {ASSETS / (args.name + '.pt')} ({size_mb:.1f} MB), step {bundle['step']}")
+    atomic_write_text(out / f"{args.name}_eval.json", json.dumps(meta, indent=1))
+    size_mb = (out / f"{args.name}.pt").stat().st_size / 2**20
+    print(f"wrote {out / (args.name + '.pt')} ({size_mb:.1f} MB), step {bundle['step']}")
 
 
 if __name__ == "__main__":

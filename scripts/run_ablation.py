@@ -3,8 +3,10 @@ with the same budget and inputs, then evaluated on the same held-out frames.
 
 Variants (one switch each from the baseline: light encoder, shared weights, PAB, LiDAR points):
 ``baseline``, ``separate`` (two GaFEs), ``no_pab`` (RPRB only), ``flat_ground`` (points
-back-projected on a ground plane, HighlyAccurate's assumption) and ``vgg16`` (the public code's
-encoder, random init: no ImageNet weights here).
+back-projected on a ground plane, HighlyAccurate's assumption), ``vgg16`` (the public code's
+encoder, random init: no ImageNet weights here) and ``contrast`` (the point contrast loss of the
+campaign, weight 0.5: what the dense supervision buys per CPU-hour; with ``--config
+configs/campaign.yaml`` both rows fine-tune the bundled model).
 
     .venv/bin/python scripts/run_ablation.py --train data/train_all \
         --eval data/eval/suburb_201 data/eval/downtown_202 data/eval/rural_203 \
@@ -31,6 +33,7 @@ VARIANTS: dict[str, list[str]] = {
     "no_pab": ["model.pab=false"],
     "flat_ground": ["model.points=flat_ground"],
     "vgg16": ["model.encoder=vgg16"],
+    "contrast": ["model.contrast_weight=0.5"],
 }
 
 

@@ -125,6 +125,11 @@ def test_train_outputs_and_exact_resume(world_root, tmp_path):
         assert e["lr"] == pytest.approx(1e-3)
     val = [e for e in lines if e["kind"] == "val"]
     assert val and val[0]["val"]["n_frames"] == 2
+    by_drive = val[0]["val_by_drive"]  # the same frames, per drive
+    assert sum(d["n_frames"] for d in by_drive.values()) == 2
+    if len(by_drive) == 1:
+        (d,) = by_drive.values()
+        assert d["lateral_m"] == pytest.approx(val[0]["val"]["lateral"]["median"], abs=1e-9)
     ck = load_checkpoint(out / "last.pt")
     assert (ck["step"], ck["epoch"], ck["batch_in_epoch"]) == (2, 0, 2)
     assert ck["train_config"]["data"]["sample"]["n_points"] == 64
@@ -371,3 +376,23 @@ def test_torchrun_two_processes_cli(world_root, tmp_path):
     assert load_checkpoint(out / "last.pt")["step"] == 3
     steps = [e["step"] for e in _log(out / "log.jsonl") if e["kind"] == "train"]
     assert steps == [1, 2, 3]
+
+
+def test_drive_medians_split_the_validation_by_drive():
+    from sibcl_fg.training.validation import drive_medians, position_median
+
+    def rec(drive, lat, lon, yaw):
+        return {"frame_id": f"2030_01_01/{drive}/image_02/data/0000000001.png",
+                "lateral_m": lat, "longitudinal_m": lon, "yaw_deg": yaw}  # fmt: skip
+
+    recs = [rec("a", 0.1, -0.2, 1.0), rec("a", -0.3, 0.4, -2.0), rec("a", 0.2, 9.0, 0.5),
+            rec("b", 3.0, 4.0, 0.1), rec("b", float("nan"), 0.0, 0.1)]  # fmt: skip
+    out = drive_medians(recs)
+    assert list(out) == ["2030_01_01/a", "2030_01_01/b"]
+    a, b = out["2030_01_01/a"], out["2030_01_01/b"]
+    assert a["n_frames"] == 3 and b["n_frames"] == 2
+    assert a["lateral_m"] == pytest.approx(0.2) and a["longitudinal_m"] == pytest.approx(0.4)
+    assert a["yaw_deg"] == pytest.approx(1.0) and a["lost_pct"] == pytest.approx(100 / 3)
+    assert a["position_m"] == pytest.approx(position_median(recs[:3]))
+    # a non-finite error counts as lost, as in the pooled score
+    assert b["position_m"] == float("inf") and b["lost_pct"] == 50.0

@@ -77,7 +77,7 @@ from sibcl_fg.training.run_folder import (
     resume_config_changes,
     truncate_log,
 )
-from sibcl_fg.training.validation import validation_records, validation_score
+from sibcl_fg.training.validation import drive_medians, validation_records, validation_score
 
 log = logging.getLogger(__name__)
 
@@ -492,7 +492,8 @@ class Trainer:
         self.write_log({"kind": "val", "step": self.step, "epoch": self.epoch,
                         "metric": self.cfg.best_metric, "score": score, "best": self.best_val,
                         "improved": improved, "time": time.perf_counter() - self.t_start,
-                        "protocol": self.validation_protocol(), "val": metrics})  # fmt: skip
+                        "protocol": self.validation_protocol(), "val": metrics,
+                        "val_by_drive": drive_medians(recs)})  # fmt: skip
         if improved:
             self.save(self.best_path, best=True)
 
@@ -517,7 +518,8 @@ class Trainer:
                         "metric": self.cfg.best_metric, "score": score,
                         "protocol": {**self.validation_protocol(), "weights": weights},
                         "time": time.perf_counter() - self.t_start,
-                        "val": metrics_of_records(recs)})  # fmt: skip
+                        "val": metrics_of_records(recs),
+                        "val_by_drive": drive_medians(recs)})  # fmt: skip
         if self.ctx.is_main:
             log.info("the validation changed: %s (step %s) scores %.4g under it",
                      self.best_path, ckpt.get("step"), score)  # fmt: skip

@@ -3,7 +3,9 @@
 :func:`validation_records` runs the model on the first ``val_max_frames`` frames of the
 validation split, each rank every ``world_size``-th frame, and gathers the per-frame records
 on every rank; :func:`validation_score` is the number ``best.pt`` is chosen by (lower is
-better): the median camera position error in metres or the mean validation loss.
+better): the median camera position error in metres or the mean validation loss;
+:func:`drive_medians` breaks the frames down by drive (a validation town each), since a pooled
+median can improve while one town's longitudinal error gets worse.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from sibcl_fg.eval.metrics import LOST_M
 from sibcl_fg.eval.single_frame import run_frames
 from sibcl_fg.runtime import DistContext
 from sibcl_fg.training.config import TrainConfig
@@ -39,6 +42,29 @@ def position_median(records: list[dict[str, Any]]) -> float:
     return float(np.median(d)) if d else math.inf
 
 
+def drive_medians(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per drive (the ``date/drive`` of each record's ``frame_id``), in order of appearance:
+    the frame count, the medians of the absolute lateral / longitudinal (m) and yaw (deg)
+    errors, of the position error (m), and the lost share (% over ``LOST_M``)."""
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        by.setdefault("/".join(str(r["frame_id"]).split("/")[:2]), []).append(r)
+    out = {}
+    for drive, rs in by.items():
+        lat = np.abs([r["lateral_m"] for r in rs])
+        lon = np.abs([r["longitudinal_m"] for r in rs])
+        pos = np.nan_to_num(np.hypot(lat, lon), nan=math.inf)
+        out[drive] = {
+            "n_frames": len(rs),
+            "lateral_m": float(np.median(lat)),
+            "longitudinal_m": float(np.median(lon)),
+            "position_m": float(np.median(pos)),
+            "yaw_deg": float(np.median(np.abs([r["yaw_deg"] for r in rs]))),
+            "lost_pct": float(100.0 * np.count_nonzero(pos > LOST_M) / len(rs)),
+        }
+    return out
+
+
 def validation_score(records: list[dict[str, Any]], metric: str) -> float:
     """The score of ``metric`` (``"loss"`` or ``"position_median_m"``); inf without frames."""
     if metric == "loss":
@@ -47,4 +73,4 @@ def validation_score(records: list[dict[str, Any]], metric: str) -> float:
     return position_median(records)
 
 
-__all__ = ["position_median", "validation_records", "validation_score"]
+__all__ = ["drive_medians", "position_median", "validation_records", "validation_score"]
