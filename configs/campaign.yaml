@@ -81,6 +81,7 @@ log_every: 10
 val_every: 200              # steps (a validation at 512 px / 5000 points: ~15 min niced)
 val_max_frames: 120
 val_batch_size: 1
+val_solver_iterations: 20   # LM iterations a level in validation: the bundle's test-time 20
 best_metric: position_median_m
 checkpoint_every: 25        # steps
 device: auto

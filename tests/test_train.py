@@ -178,7 +178,8 @@ def test_validation_sample_sizes_and_rescore_on_resume(world_root, tmp_path):
 
     cfg = _cfg(world_root, max_steps=2)
     # data.val_sample: the validation split's own sizes; training keeps its own
-    val_cfg = replace(cfg, max_steps=4, data=replace(cfg.data, val_sample={"n_points": 48}))
+    val_cfg = replace(cfg, max_steps=4, data=replace(cfg.data, val_sample={"n_points": 48}),
+                      val_solver_iterations=7)  # fmt: skip
     assert split_dataset_config(val_cfg.data, "test1", False)["sample"].n_points == 48
     assert split_dataset_config(val_cfg.data, "train", True)["sample"].n_points == 64
     for bad, msg in (
@@ -204,6 +205,10 @@ def test_validation_sample_sizes_and_rescore_on_resume(world_root, tmp_path):
     assert rescore[0]["protocol"]["n_points"] == 48 and rescore[0]["val"]["n_frames"] == 2
     vals = [e for e in lines if e["kind"] == "val"]
     assert [e["protocol"]["n_points"] for e in vals] == [64, 48]
+    its = [e["protocol"]["solver_iterations"] for e in vals]
+    assert (
+        its == [cfg.model.solver.iterations, 7] and rescore[0]["protocol"]["solver_iterations"] == 7
+    )
     # the new scores are compared with best.pt's new one, not with the old score
     assert vals[1]["improved"] == (vals[1]["score"] < rescore[0]["score"])
     # and the rescore drew no random number the training would have drawn
@@ -396,3 +401,28 @@ def test_drive_medians_split_the_validation_by_drive():
     assert a["position_m"] == pytest.approx(position_median(recs[:3]))
     # a non-finite error counts as lost, as in the pooled score
     assert b["position_m"] == float("inf") and b["lost_pct"] == 50.0
+
+
+def test_validation_solver_iterations_are_set_and_restored():
+    from sibcl_fg.solver.lm import LMSolver, SolverConfig
+    from sibcl_fg.training.validation import solver_iterations
+
+    class Holder(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.solver = LMSolver(SolverConfig(iterations=5))
+
+    m = Holder()
+    with solver_iterations(m, 20):
+        assert m.solver.cfg.iterations == 20
+    assert m.solver.cfg.iterations == 5
+    with pytest.raises(RuntimeError), solver_iterations(m, 3):
+        assert m.solver.cfg.iterations == 3
+        raise RuntimeError("boom")
+    assert m.solver.cfg.iterations == 5
+    with solver_iterations(m, None):  # None: as configured
+        assert m.solver.cfg.iterations == 5
+    with pytest.raises(ConfigError, match=r"val_solver_iterations: must be >= 1"):
+        from sibcl_fg.training.config import TrainConfig
+
+        TrainConfig(val_solver_iterations=0)

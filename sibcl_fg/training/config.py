@@ -15,6 +15,7 @@ from typing import Any, Literal
 from sibcl_fg.config import ConfigError, check_range, deep_merge, from_dict, load_config, to_dict
 from sibcl_fg.data.build import SampleConfig
 from sibcl_fg.models import ModelConfig
+from sibcl_fg.solver.lm import MAX_ITERATIONS
 
 MAX_CROP_JITTER_M = 100.0
 """m: the largest ``data.val_crop_jitter_m`` (``data.sample.crop_jitter_m`` has the same)."""
@@ -106,6 +107,9 @@ class TrainConfig:
     val_every: int = 0  # steps between validations (0: at the end of each epoch)
     val_max_frames: int | None = 200  # validate on the first N frames of val_split
     val_batch_size: int = 1
+    # LM iterations a level in validation (null: the model's, i.e. training's few); the bundle
+    # runs 20 at test time, and a checkpoint ranks differently at 5 than at 20
+    val_solver_iterations: int | None = None
     best_metric: Literal["position_median_m", "loss"] = "position_median_m"
     checkpoint_every: int = 200  # steps between last.pt writes (and at the end)
     device: str = "auto"  # auto | cpu | cuda
@@ -126,6 +130,8 @@ class TrainConfig:
         check_range("val_every", self.val_every, ge=0)  # 0: at the end of each epoch
         check_range("val_max_frames", self.val_max_frames, ge=1, none_ok=True)
         check_range("val_batch_size", self.val_batch_size, ge=1, le=MAX_BATCH_SIZE)
+        check_range("val_solver_iterations", self.val_solver_iterations, ge=1,
+                    le=MAX_ITERATIONS, none_ok=True)  # fmt: skip
         check_range("checkpoint_every", self.checkpoint_every, ge=1)
 
 
@@ -150,7 +156,7 @@ def split_dataset_config(data: DataConfig, split: str, train: bool) -> dict[str,
 
 VALIDATION_KEYS = (
     "data.val_split", "data.val_crop_jitter_m", "data.val_sample", "val_max_frames",
-    "best_metric", "model.norm_stats",
+    "best_metric", "model.norm_stats", "val_solver_iterations",
 )  # fmt: skip
 """Dotted keys that define the validation score: a resumed run that changes one of them
 (``--force``) scores ``best.pt`` again before comparing new scores with it."""

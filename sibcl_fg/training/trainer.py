@@ -77,7 +77,12 @@ from sibcl_fg.training.run_folder import (
     resume_config_changes,
     truncate_log,
 )
-from sibcl_fg.training.validation import drive_medians, validation_records, validation_score
+from sibcl_fg.training.validation import (
+    drive_medians,
+    solver_iterations,
+    validation_records,
+    validation_score,
+)
 
 log = logging.getLogger(__name__)
 
@@ -483,7 +488,9 @@ class Trainer:
         self.last_val_step = self.step
         if self.val_ds is None:
             return
-        recs = validation_records(self.ema or self.model, self.val_ds, self.cfg, self.ctx)
+        model = self.ema or self.model
+        with solver_iterations(model, self.cfg.val_solver_iterations):
+            recs = validation_records(model, self.val_ds, self.cfg, self.ctx)
         metrics = metrics_of_records(recs)
         score = validation_score(recs, self.cfg.best_metric)
         improved = math.isfinite(score) and (self.best_val is None or score < self.best_val)
@@ -509,7 +516,8 @@ class Trainer:
         model = copy.deepcopy(self.model)
         load_state_checked(model, ckpt, self.cfg.model, source=self.best_path)
         state = rng_state()
-        recs = validation_records(model, self.val_ds, self.cfg, self.ctx)
+        with solver_iterations(model, self.cfg.val_solver_iterations):
+            recs = validation_records(model, self.val_ds, self.cfg, self.ctx)
         set_rng_state(state)
         score = validation_score(recs, self.cfg.best_metric)
         self.best_val = score if math.isfinite(score) else None
@@ -531,6 +539,8 @@ class Trainer:
         weights = "ema" if self.ema is not None else "last"
         return {"frames": self.cfg.val_max_frames, "weights": weights,
                 "norm_stats": self.cfg.model.norm_stats,
+                "solver_iterations": self.cfg.val_solver_iterations
+                or self.cfg.model.solver.iterations,
                 **{k: sample[k] for k in keep}}  # fmt: skip
 
     # ------------------------------------------------------------------ output

@@ -10,7 +10,10 @@ median can improve while one town's longitudinal error gets worse.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -33,6 +36,22 @@ def validation_records(
     recs = run_frames(model, ds, indices, ctx.device, cfg.val_batch_size, cfg.num_workers,
                       with_loss=cfg.best_metric == "loss")  # fmt: skip
     return sorted((r for part in ctx.gather(recs) for r in part), key=lambda r: r["index"])
+
+
+@contextmanager
+def solver_iterations(model: torch.nn.Module, n: int | None) -> Iterator[None]:
+    """Run the block with the model's LM at ``n`` iterations a level (None: as configured);
+    the solver's config is restored afterwards, also on an error."""
+    solver = getattr(getattr(model, "module", model), "solver", None)
+    if n is None or solver is None:
+        yield
+        return
+    old = solver.cfg
+    solver.cfg = dataclasses.replace(old, iterations=int(n))
+    try:
+        yield
+    finally:
+        solver.cfg = old
 
 
 def position_median(records: list[dict[str, Any]]) -> float:
@@ -73,4 +92,10 @@ def validation_score(records: list[dict[str, Any]], metric: str) -> float:
     return position_median(records)
 
 
-__all__ = ["drive_medians", "position_median", "validation_records", "validation_score"]
+__all__ = [
+    "drive_medians",
+    "position_median",
+    "solver_iterations",
+    "validation_records",
+    "validation_score",
+]
