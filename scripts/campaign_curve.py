@@ -42,11 +42,15 @@ def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> di
 def source_of(entry: dict) -> str:
     """A validation line's source: ``train_val`` (the training's sizes; lines written before
     the protocol was logged) or ``val_<crop>px_<points>pts`` (``data.val_sample`` set), with
-    ``_bnbatch`` when BatchNorm used each forward's statistics (``model.norm_stats=batch``)."""
+    ``_bnbatch`` when BatchNorm used each forward's statistics (``model.norm_stats=batch``) and
+    ``_it<N>`` when the line logs the LM iterations it ran (``val_solver_iterations``; lines
+    without it ran the training's)."""
     p = entry.get("protocol")
     if not p:
         return "train_val"
     suffix = "_bnbatch" if p.get("norm_stats") == "batch" else ""
+    if p.get("solver_iterations") is not None:
+        suffix += f"_it{int(p['solver_iterations'])}"
     return f"val_{p['sat_size_px']}px_{p['n_points']}pts{suffix}"
 
 

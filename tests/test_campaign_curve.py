@@ -1,0 +1,48 @@
+"""scripts/campaign_curve.py: validation lines of different protocols become rows of different
+sources, a rescore lands at best.pt's step."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _val(step: int, pos: float, kind: str = "val", **protocol) -> dict:
+    e = {"kind": kind, "step": step, "time": 36.0 * step,
+         "val": {"position_median_m": pos, "n_frames": 3}}  # fmt: skip
+    if protocol:
+        e["protocol"] = {"sat_size_px": 512, "n_points": 5000, **protocol}
+    return e
+
+
+def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
+    lines = [
+        {"kind": "train", "step": 10, "time": 360.0},
+        _val(10, 2.0),  # before the protocol was logged
+        _val(20, 1.5, norm_stats="running"),
+        _val(30, 1.2, norm_stats="batch"),
+        {**_val(40, 1.1, "val_rescore", norm_stats="batch", solver_iterations=20),
+         "best_step": 30},  # fmt: skip
+        _val(50, 0.9, norm_stats="batch", solver_iterations=20),
+    ]
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps(e) + "\n" for e in lines))
+    out = tmp_path / "curve.csv"
+    res = subprocess.run([sys.executable, str(REPO / "scripts" / "campaign_curve.py"),
+                          "--log", str(log), "--out", str(out), "--png",
+                          str(tmp_path / "c.png")], capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    rows = [(int(r["step"]), r["source"], float(r["position_median_m"]))
+            for r in csv.DictReader(open(out, newline=""))]  # fmt: skip
+    assert rows == [
+        (10, "train_val", 2.0),
+        (20, "val_512px_5000pts", 1.5),
+        (30, "val_512px_5000pts_bnbatch", 1.2),
+        (30, "val_512px_5000pts_bnbatch_it20", 1.1),
+        (50, "val_512px_5000pts_bnbatch_it20", 0.9),
+    ]
