@@ -26,8 +26,10 @@ def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
         _val(10, 2.0),  # before the protocol was logged
         _val(20, 1.5, norm_stats="running"),
         _val(30, 1.2, norm_stats="batch"),
-        {**_val(40, 1.1, "val_rescore", norm_stats="batch", solver_iterations=20),
-         "best_step": 30},  # fmt: skip
+        {
+            **_val(40, 1.1, "val_rescore", norm_stats="batch", solver_iterations=20),
+            "best_step": 30,
+        },  # fmt: skip
         _val(50, 0.9, norm_stats="batch", solver_iterations=20),
     ]
     log = tmp_path / "log.jsonl"
