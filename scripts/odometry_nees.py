@@ -42,7 +42,7 @@ def report(run: Path, cfg: FusionConfig) -> dict:
     d_gt, d_est = _steps(gt), _steps(est)
     r = d_est - d_gt
     r[:, 2] = wrap_rad(r[:, 2])
-    C = odom_step_covariance(d_est, cfg.odom)
+    C = odom_step_covariance(d_est, cfg.odom, np.arange(len(d_est)))  # with the startup
     d2 = nees(r, C)
     per_axis = (r**2 / np.diagonal(C, axis1=1, axis2=2)).mean(0)
     L_gt = float(np.hypot(d_gt[:, 0], d_gt[:, 1]).sum())

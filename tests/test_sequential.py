@@ -451,6 +451,43 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
     assert not r.relocalized and np.isfinite(r.anchor_m2)
 
 
+def test_a_restarted_online_pass_leaves_out_the_fix_searched_around_the_refuted_estimate():
+    """At a frame whose anchors refuted the online estimate, the frame's fix was searched around
+    that estimate: the restarted smoother starts from the anchors alone (the frame's fix is
+    not used, the batch still weighs it: ``refuted``); elsewhere the same fix is used."""
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.localizer import WEIGHED_STATUSES, SequentialLocalizer
+    from sibcl_fg.sequential.records import FrameRecord
+
+    def record(relocalized: bool) -> FrameRecord:
+        r = FrameRecord(5, "5", 0.5, np.zeros(3), np.zeros(2), 0.0)
+        r.prior, r.prior_cov = np.array([10.0, 0.0, 0.0]), np.diag([9.0, 9.0, 0.01])
+        r.fix, r.fix_cov, r.fix_failed = (
+            np.array([14.0, 0.0, 0.0]),
+            np.diag([0.1, 0.1, 1e-4]),
+            False,
+        )
+        r.relocalized = relocalized
+        return r
+
+    for relocalized in (True, False):
+        loc = SequentialLocalizer.__new__(SequentialLocalizer)
+        loc.cfg = loc.run_cfg = SmoothConfig()
+        loc.state = P.Progress({})
+        loc.prior_cov0 = np.diag([9.0, 9.0, 0.01])
+        loc.smoother = None
+        r = record(relocalized)
+        decision = loc._correct(r, 5)
+        est, _ = loc.smoother.estimate()
+        if relocalized:
+            assert decision.reason == "no_fix" and not decision.used
+            np.testing.assert_allclose(est, r.prior, atol=1e-9)
+        else:
+            assert decision.used and est[0] > 13.0
+    assert "refuted" in WEIGHED_STATUSES
+
+
 def _rebatch_stub(T_gt: np.ndarray, est: np.ndarray, fixes: np.ndarray, status: list[str]):
     """A localizer after len(T_gt) frames whose online estimates were ``est``, with the fixes
     ``fixes`` (status per frame) and the true odometry between the frames."""

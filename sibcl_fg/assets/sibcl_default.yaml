@@ -46,6 +46,11 @@ model:
   beta_low: 10.0
   beta_high: 50.0
   loss_clamp: 50.0
+  contrast_weight: 0.5
+  contrast_points: 256
+  contrast_tau: 0.1
+  contrast_min_sep_px: 1.0
+  norm_stats: batch
 data:
   dataset: kitti
   root: data/train_all
@@ -74,13 +79,17 @@ data:
       enabled: true
       sat_rotation_deg: 180.0
   val_crop_jitter_m: 0.0
+  val_sample:
+    n_points: 5000
+    sat_size_px: 512
 optim:
-  lr: 0.0001
+  lr: 1.0e-05
   betas:
   - 0.9
   - 0.999
   weight_decay: 0.0
   grad_clip: 10.0
+  ema_decay: 0.998
 batch_size: 3
 epochs: 1000
 max_steps: null
@@ -88,7 +97,7 @@ max_time_s: 1800.0
 num_workers: 1
 seed: 0
 log_every: 10
-val_every: 100
+val_every: 200
 val_max_frames: 120
 val_batch_size: 1
 best_metric: position_median_m

@@ -103,11 +103,17 @@ class _Drive:
     anchor_valid: np.ndarray  # (N,) usable anchors
 
 
-def _odometry_factors(cfg: FusionConfig, deltas: np.ndarray, dt_s: np.ndarray) -> tuple:
-    """The between factors of the drive (missing steps bridged) and the bridged mask."""
+def _odometry_factors(
+    cfg: FusionConfig, deltas: np.ndarray, dt_s: np.ndarray, first_step: int = 0
+) -> tuple:
+    """The between factors of the drive (missing steps bridged) and the bridged mask;
+    ``first_step``: the index in the drive of the first step (the odometry's startup)."""
     filled, bridged = bridge_deltas(deltas, dt_s)
+    index = first_step + np.arange(len(filled))
     C_step = np.where(
-        bridged[:, None, None], cv_step_covariance(cfg.odom), odom_step_covariance(filled, cfg.odom)
+        bridged[:, None, None],
+        cv_step_covariance(cfg.odom),
+        odom_step_covariance(filled, cfg.odom, index),
     )
     C_factor = step_to_factor_cov(filled, C_step)
     factors = [
@@ -252,6 +258,7 @@ def _prepare(
     initial: np.ndarray | None,
     alternatives: tuple[np.ndarray, np.ndarray] | None,
     anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    first_step: int = 0,
 ) -> _Drive:
     check_robust(cfg.fix)
     T_prior, C_prior, deltas, dt_s, fix_pose, fix_cov_world = check_drive(
@@ -259,7 +266,7 @@ def _prepare(
     )
     n = len(fix_pose)
     use_fix = bool_array("use_fix", use_fix, n)
-    odometry, filled, bridged = _odometry_factors(cfg, deltas, dt_s)
+    odometry, filled, bridged = _odometry_factors(cfg, deltas, dt_s, first_step)
     prior = gtsam.PriorFactorPose2(
         X(0), pose2(T_prior), gaussian(world_to_body_cov(C_prior, T_prior[2]))
     )
@@ -420,6 +427,7 @@ def solve_batch(
     compute_covariance: bool | Literal["last"] = True,
     alternatives: tuple[np.ndarray, np.ndarray] | None = None,
     anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    first_step: int = 0,
 ) -> BatchResult:
     """Offline smoothing of a whole drive of N frames with Levenberg-Marquardt.
 
@@ -433,9 +441,11 @@ def solve_batch(
     of the loop, poses (N, 3) and covariances (N, 3, 3) (NaN = none), the referee of the
     fixes (module docstring). Covariances come from gtsam.Marginals (NaN when
     ``compute_covariance`` is False; ``"last"``: the newest pose's only, the others NaN).
+    ``first_step``: the drive's index of the first step (a window of a longer drive), for the
+    odometry's startup noise (``odom.startup_steps``).
     """
     drive = _prepare(cfg, prior_pose, prior_cov_world, deltas, dt_s, fix_pose, fix_cov_world,
-                     use_fix, initial, alternatives, anchors)  # fmt: skip
+                     use_fix, initial, alternatives, anchors, first_step)  # fmt: skip
     n = len(drive.start)
     sol, choice, rounds, graph = _solve_from(cfg, drive, drive.start)
     inlier = _agreeing(cfg, drive, choice, sol.in_map())

@@ -23,6 +23,13 @@ class OdomNoiseConfig:
     sigma_yaw_per_m: float = 0.01  # deg per m travelled
     cv_sigma_xy_m: float = 2.0  # m, constant-velocity bridge of a missing odometry step
     cv_sigma_yaw_deg: float = 5.0  # deg, same
+    # KISS-ICP's first steps of a drive (its local map holds a scan or two, its motion model
+    # starts at rest) are off by up to 0.6 m forward on the synthetic drives, ten times its
+    # later steps: the first startup_steps steps get startup_sigma_xy_m more (0: none; 8 makes
+    # the steps' NEES consistent but let the first, biased fixes pull the first frames: the
+    # offline p95 of the validation drives 0.79 -> 1.38 m downtown, 0.55 -> 1.28 m rural)
+    startup_steps: int = 0
+    startup_sigma_xy_m: float = 0.3  # m
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
@@ -32,6 +39,8 @@ class OdomNoiseConfig:
             check_range(key, getattr(self, key), gt=0)
         for key in ("sigma_xy_per_m", "sigma_yaw_per_deg", "sigma_yaw_per_m"):
             check_range(key, getattr(self, key), ge=0)
+        check_range("startup_steps", self.startup_steps, ge=0, le=100_000)
+        check_range("startup_sigma_xy_m", self.startup_sigma_xy_m, ge=0, le=100)
 
 
 @dataclass

@@ -39,11 +39,16 @@ def chi2_3_ppf(q: float) -> float:
     return 0.5 * (lo + hi)
 
 
-def odom_step_covariance(delta: np.ndarray, cfg: OdomNoiseConfig) -> np.ndarray:
+def odom_step_covariance(
+    delta: np.ndarray, cfg: OdomNoiseConfig, step_index: np.ndarray | int | None = None
+) -> np.ndarray:
     """Diagonal covariance (..., 3, 3) (m^2, m^2, rad^2) of odometry steps (..., 3).
 
     ``delta`` = (dx_m, dy_m, dyaw_rad) in the body frame of the earlier pose. Sigmas are a
-    constant part plus parts proportional to the distance travelled and the angle turned.
+    constant part plus parts proportional to the distance travelled and the angle turned;
+    steps whose index in the drive (``step_index``, broadcast with ``delta[..., 0]``; step k
+    goes from frame k to k + 1; None: no startup) is below ``cfg.startup_steps`` get
+    ``cfg.startup_sigma_xy_m`` more (the odometry's first steps).
     """
     delta = np.asarray(delta, dtype=float)
     if delta.shape[-1:] != (3,):
@@ -51,6 +56,9 @@ def odom_step_covariance(delta: np.ndarray, cfg: OdomNoiseConfig) -> np.ndarray:
     dist_m = np.hypot(delta[..., 0], delta[..., 1])
     turn_deg = np.degrees(np.abs(delta[..., 2]))
     sigma_xy_m = cfg.sigma_xy_m + cfg.sigma_xy_per_m * dist_m
+    if step_index is not None and cfg.startup_steps > 0:
+        startup = np.asarray(step_index) < cfg.startup_steps
+        sigma_xy_m = sigma_xy_m + np.where(startup, cfg.startup_sigma_xy_m, 0.0)
     sigma_yaw_rad = np.radians(
         cfg.sigma_yaw_deg + cfg.sigma_yaw_per_deg * turn_deg + cfg.sigma_yaw_per_m * dist_m
     )

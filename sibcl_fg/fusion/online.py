@@ -74,12 +74,20 @@ class OnlineSmoother:
     Per frame: :meth:`predict` (odometry or a bridge; adds node k) then :meth:`correct` (gates
     the fix, adds it, runs one iSAM2 update). Frame 0 (added by the constructor with its prior)
     takes a :meth:`correct` too; a :meth:`predict` right after the constructor first corrects
-    frame 0 without a fix.
+    frame 0 without a fix. ``first_frame``: the drive's index of node 0 (a smoother restarted
+    mid-drive), for the odometry's startup noise (``odom.startup_steps``).
     """
 
-    def __init__(self, cfg: FusionConfig, prior_pose: np.ndarray, prior_cov_world: np.ndarray):
+    def __init__(
+        self,
+        cfg: FusionConfig,
+        prior_pose: np.ndarray,
+        prior_cov_world: np.ndarray,
+        first_frame: int = 0,
+    ):
         check_robust(cfg.fix)
         self.cfg = cfg
+        self._first_frame = int(first_frame)
         T_prior = as_array("prior_pose", prior_pose, (3,))
         C_prior = as_array("prior_cov_world", prior_cov_world, (3, 3))
         if not (np.isfinite(T_prior).all() and np.isfinite(C_prior).all()):
@@ -169,7 +177,7 @@ class OnlineSmoother:
             C_step = self._cv_cov
             self._n_bridged += 1
         else:
-            C_step = odom_step_covariance(d, self.cfg.odom)
+            C_step = odom_step_covariance(d, self.cfg.odom, self._first_frame + self._k)
             self._last_delta, self._last_dt_s = d.copy(), float(dt_s)
         T_prev, C_prev_body = self._newest_body()
         # X_k = X_prev Exp(xi) Exp(n) D = X_prev D Exp(Ad(D^-1) (xi + n)) to first order

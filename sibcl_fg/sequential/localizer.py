@@ -63,9 +63,10 @@ log = logging.getLogger(__name__)
 STAGES = ("load_s", "odometry_s", "sample_s", "gafe_s", "lm_s", "fusion_s", "batch_s")
 """Stages of ``summary.json["timing_s"]`` (seconds summed over the frames)."""
 
-WEIGHED_STATUSES = ("used", "gate", "unconfirmed")
+WEIGHED_STATUSES = ("used", "gate", "unconfirmed", "refuted")
 """Statuses of the fixes the online pass weighed (its gate's choice aside): a batch judges
-them all afresh."""
+them all afresh. ``refuted``: the fix of a frame whose anchors refuted the online estimate,
+searched around that estimate, so not used by the restarted online pass."""
 
 NO_FIX_STATUSES = ("outage", "no_coverage", "failed")
 """Statuses that say why a frame has no fix; the fusion's decision does not replace them."""
@@ -354,7 +355,7 @@ class SequentialLocalizer:
         restart = self._rebatch()
         if restart is not None:
             rec.restart_pose, rec.restart_cov = restart
-            self.smoother = self._restarted(*restart)
+            self.smoother = self._restarted(*restart, len(s.records) - 1)
         prior, cov = self.smoother.predict(delta, s.dts[-1])
         s.timing["fusion_s"] += time.perf_counter() - t0
         rec.prior, rec.prior_cov = np.asarray(prior, np.float64), np.asarray(cov, np.float64)
@@ -374,7 +375,7 @@ class SequentialLocalizer:
         # the window's first frame: frame 0's coarse prior, or a later frame's online estimate
         # held no tighter than that prior (the window must be free to move it)
         start = recs[0].prior if j0 == 0 else recs[0].est
-        res = self._solve(recs, s.deltas[j0 : n - 1], s.dts[j0 : n - 1], start, "last")
+        res = self._solve(recs, s.deltas[j0 : n - 1], s.dts[j0 : n - 1], start, "last", j0)
         pose, cov = res.poses[-1], res.covs[-1]
         est, est_cov = self.smoother.estimate()
         if not (np.isfinite(pose).all() and np.isfinite(cov).all()):
@@ -402,19 +403,22 @@ class SequentialLocalizer:
                  float(np.hypot(*(pose - est)[:2])), m2, cost_batch, cost_online)  # fmt: skip
         return pose.copy(), cov.copy()
 
-    def _restarted(self, pose: np.ndarray, cov: np.ndarray) -> OnlineSmoother:
-        """A new online smoother whose first node (the last frame done) is ``pose``."""
-        smoother = OnlineSmoother(self.run_cfg.fusion, pose, cov)
+    def _restarted(self, pose: np.ndarray, cov: np.ndarray, k: int) -> OnlineSmoother:
+        """A new online smoother whose first node (the last frame done, record ``k``) is
+        ``pose``."""
+        smoother = OnlineSmoother(self.run_cfg.fusion, pose, cov, first_frame=k)
         smoother.correct(None, None)
         return smoother
 
     def _solve(self, records: list[FrameRecord], deltas: list[np.ndarray | None],
                dts: list[float], start: np.ndarray,
-               compute_covariance: bool | Literal["last"] = True) -> Any:  # fmt: skip
+               compute_covariance: bool | Literal["last"] = True,
+               first: int = 0) -> Any:  # fmt: skip
         """:func:`solve_batch` of ``records`` (with the odometry steps and their durations
-        between them) from the coarse prior ``start`` of the first: every fix the online pass
-        weighed, gated ones too (the batch judges them afresh: robust kernels, two starts, the
-        referee, the fallback; the online gate's choices do not bind it), and the anchors."""
+        between them; ``first``: the drive's index of the first record) from the coarse prior
+        ``start`` of the first: every fix the online pass weighed, gated ones too (the batch
+        judges them afresh: robust kernels, two starts, the referee, the fallback; the online
+        gate's choices do not bind it), and the anchors."""
         d = np.stack([np.full(3, np.nan) if x is None else x for x in deltas]).reshape(-1, 3)
         use = np.array([r.status in WEIGHED_STATUSES for r in records])
         fix, fix_cov, alternatives = candidates(records)
@@ -423,7 +427,8 @@ class SequentialLocalizer:
         return solve_batch(self.run_cfg.fusion, start, self.prior_cov0, d, np.asarray(dts),
                            fix, fix_cov, use, initial=stack(records, "est"),
                            compute_covariance=compute_covariance,
-                           alternatives=alternatives, anchors=anchors)  # fmt: skip
+                           alternatives=alternatives, anchors=anchors,
+                           first_step=first)  # fmt: skip
 
     def _box_prior(self, rec: FrameRecord) -> np.ndarray:
         """The frame's coarse prior: the truth moved by the paper's sampled offset (seeded
@@ -479,9 +484,11 @@ class SequentialLocalizer:
             return
         t0 = time.perf_counter()
         self._judge_anchor(rec)
-        decision = self._correct(rec)
+        decision = self._correct(rec, len(self.state.records))
         if rec.status not in NO_FIX_STATUSES or decision.used:
             rec.status = decision.reason
+        if rec.relocalized and rec.has_fix and rec.status not in NO_FIX_STATUSES:
+            rec.status = "refuted"
         rec.mahalanobis2 = decision.mahalanobis2
         rec.est, rec.est_cov = self.smoother.estimate()
         self.state.timing["fusion_s"] += time.perf_counter() - t0
@@ -520,14 +527,17 @@ class SequentialLocalizer:
             rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
             self.smoother = None
 
-    def _correct(self, rec: FrameRecord) -> FixDecision:
-        """The online smoother's update of ``rec``'s node with its fix (started at frame 0,
-        restarted at a frame whose anchors refuted it)."""
+    def _correct(self, rec: FrameRecord, k: int) -> FixDecision:
+        """The online smoother's update of ``rec``'s node (record ``k``) with its fix
+        (started at frame 0, restarted at a frame whose anchors refuted it)."""
         if self.smoother is None:
             cov0 = rec.prior_cov if rec.relocalized else self.prior_cov0
-            self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, cov0)
-        fix = rec.fix if rec.has_fix else None
-        alternatives = (rec.alternatives, rec.alternatives_cov) if len(rec.alternatives) else None
+            self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, cov0, first_frame=k)
+        # at a restart the frame's fix was searched around the estimate its anchors refuted:
+        # the restarted pass starts from the anchors alone (the next fix searches around them)
+        fix = rec.fix if rec.has_fix and not rec.relocalized else None
+        alternatives = (rec.alternatives, rec.alternatives_cov) \
+            if len(rec.alternatives) and not rec.relocalized else None  # fmt: skip
         decision = self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
                                          failed=rec.fix_failed, quality=rec.fix_quality,
                                          alternatives=alternatives)  # fmt: skip
@@ -639,12 +649,12 @@ class SequentialLocalizer:
         if not self.mode.fuse:
             return
         if rec.rebatched:
-            self.smoother = self._restarted(rec.restart_pose, rec.restart_cov)
+            self.smoother = self._restarted(rec.restart_pose, rec.restart_cov, k - 1)
         if rec.relocalized:
             self.smoother = None
         if self.smoother is not None:
             self.smoother.predict(s.deltas[k - 1], s.dts[k - 1])
-        self._correct(rec)
+        self._correct(rec, k)
         assert self.smoother is not None
         est, _ = self.smoother.estimate()
         if not np.allclose(est, rec.est, rtol=0.0, atol=1e-9, equal_nan=True):

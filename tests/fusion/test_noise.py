@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from sibcl_fg.config import ConfigError
 from sibcl_fg.fusion import (
     FixConfig,
     OdomNoiseConfig,
@@ -73,6 +74,23 @@ def test_odom_step_covariance_hand_value_and_growth():
     assert np.all(np.diff(var[:3, 0]) > 0) and np.all(np.diff(var[:3, 2]) > 0)  # distance
     assert var[3, 0] == var[2, 0] and var[3, 2] > var[2, 2]  # turning adds only yaw noise
     assert odom_step_covariance(np.zeros((4, 7, 3)), cfg).shape == (4, 7, 3, 3)
+
+
+def test_odom_startup_steps_get_more_position_noise():
+    cfg = OdomNoiseConfig(startup_steps=3, startup_sigma_xy_m=0.3)
+    steps = np.tile([1.0, 0.0, 0.0], (5, 1))
+    plain = odom_step_covariance(steps, cfg)  # no index: no startup
+    var = np.diagonal(odom_step_covariance(steps, cfg, np.arange(5)), axis1=-2, axis2=-1)
+    np.testing.assert_allclose(var[:3, :2], (0.03 + 0.3) ** 2)  # sigmas add up
+    np.testing.assert_allclose(var[3:, :2], 0.03**2)
+    np.testing.assert_allclose(var[:, 2], plain[:, 2, 2])  # yaw untouched
+    # a window later in the drive (index >= startup_steps) has none; a scalar index broadcasts
+    np.testing.assert_allclose(odom_step_covariance(steps, cfg, 3 + np.arange(5)), plain)
+    assert odom_step_covariance(steps[0], cfg, 2)[0, 0] == pytest.approx(0.33**2)
+    off = OdomNoiseConfig(startup_steps=0)
+    np.testing.assert_allclose(odom_step_covariance(steps, off, np.arange(5)), plain)
+    with pytest.raises(ConfigError, match="startup_sigma_xy_m"):
+        OdomNoiseConfig(startup_sigma_xy_m=-1.0)
 
 
 def test_fix_covariance_scale_floor_and_non_finite():
