@@ -62,6 +62,7 @@ data:
   val_sample:
     n_points: 5000
     sat_size_px: 512        # px
+    image_size: [624, 192]  # px, the size evaluate (final_eval.sh) and smooth run at
   train_options:
     vary_per_epoch: true
     augment:
