@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-ROBUST_KERNELS = ("cauchy", "huber", "none")
+ROBUST_KERNELS = ("cauchy", "huber", "gm", "none")
 """The M-estimators a fix's noise model can be wrapped in (``fix.robust``)."""
 
 
@@ -51,7 +51,11 @@ class FixConfig:
     min_sigma_m: float = 0.05  # m, floor of each position sigma
     min_sigma_yaw_deg: float = 0.1  # deg, floor of the yaw sigma
     max_sigma_m: float = 5.0  # m, fixes with a larger position sigma are rejected
-    robust: str = "cauchy"  # cauchy | huber | none
+    # cauchy | huber | gm | none. gm (Geman-McClure): a fix's cost is bounded, so a run of
+    # consistent wrong fixes (a repeated block) is dropped rather than met halfway by bending
+    # the odometry (validation drives: offline p95 downtown 202 0.79 -> 0.53 m, rural 203
+    # 0.55 -> 0.39 m, medians on par, but rural online p95 4.9 -> 12.7 m); not yet the default
+    robust: str = "cauchy"
     robust_k: float = 2.0  # sigmas (whitened units), kernel width
     gate_chi2: float = 16.27  # Mahalanobis^2 gate (chi2 3 dof, 99.9 %), against the prediction
     gate_max_sigma_m: float = 25.0  # m, no gate while the predicted position sigma is larger

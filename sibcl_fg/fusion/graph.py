@@ -12,10 +12,8 @@ import math
 import gtsam
 import numpy as np
 
-from .config import FixConfig
+from .config import ROBUST_KERNELS, FixConfig
 from .se2 import scale_twist
-
-ROBUST_KERNELS = ("cauchy", "huber", "none")
 
 
 def as_array(name: str, value: object, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -54,6 +52,8 @@ def fix_noise(cov_body: np.ndarray, cfg: FixConfig) -> gtsam.noiseModel.Base:
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k)
     elif cfg.robust == "huber":
         kernel = gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k)
+    elif cfg.robust == "gm":
+        kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(cfg.robust_k)
     else:
         return base
     return gtsam.noiseModel.Robust.Create(kernel, base)

@@ -332,3 +332,7 @@ def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
     e_refit = np.median(position_errors_m(refit.poses, T_gt)[60:])
     assert e_refit < 0.2 * e_pulled and e_refit < 0.15, (e_refit, e_pulled)
     assert not refit.inlier[:60].any() and refit.inlier[60:].mean() > 0.9
+    # Geman-McClure bounds each fix's cost: the same 60 fixes do not pull even without the refit
+    gm = from_dict(FusionConfig, {"fallback": {"refit_inliers": False}, "fix": {"robust": "gm"}})
+    e_gm = np.median(position_errors_m(solve_batch(gm, *args).poses, T_gt)[60:])
+    assert e_gm < 0.15 and e_gm < 0.2 * e_pulled, (e_gm, e_pulled)
