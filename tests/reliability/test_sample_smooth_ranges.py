@@ -35,7 +35,7 @@ SMOOTH_BAD = [
     ("fusion.fix.gate_chi2=-1", "fusion.fix.gate_chi2: must be > 0, got -1.0"),
     ("fusion.fix.gate_max_sigma_m=0", "fusion.fix.gate_max_sigma_m: must be > 0"),
     ("fusion.fix.robust_k=0", "fusion.fix.robust_k: must be > 0"),
-    ("fusion.fix.robust=fancy", "fusion.fix.robust: expected one of cauchy, huber, none"),
+    ("fusion.fix.robust=fancy", "fusion.fix.robust: expected one of cauchy, huber, gm, none"),
     ("fusion.isam_relinearize_threshold=-1", "fusion.isam_relinearize_threshold: must be >= 0"),
     ("fusion.isam_relinearize_skip=0", "fusion.isam_relinearize_skip: must be >= 1, got 0"),
     ("fix_search_min_m=0", "fix_search_min_m: must be > 0 and <= 1000, got 0"),
