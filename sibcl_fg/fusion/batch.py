@@ -163,7 +163,7 @@ def _graph(
     if anchors is not None:
         fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k]) for k in np.flatnonzero(anchors)]
     for k, T, C in fixes:
-        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix)
+        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix, cfg.fix.batch_robust or None)
         if biased:
             graph.add(map_bias.fix_factor(int(k), pose2(T), noise))
         else:

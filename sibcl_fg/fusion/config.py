@@ -56,6 +56,7 @@ class FixConfig:
     # the odometry (validation drives: offline p95 downtown 202 0.79 -> 0.53 m, rural 203
     # 0.55 -> 0.39 m, medians on par, but rural online p95 4.9 -> 12.7 m); not yet the default
     robust: str = "cauchy"
+    batch_robust: str = ""  # the batch's kernel ("": robust's); the online pass keeps robust
     robust_k: float = 2.0  # sigmas (whitened units), kernel width
     gate_chi2: float = 16.27  # Mahalanobis^2 gate (chi2 3 dof, 99.9 %), against the prediction
     gate_max_sigma_m: float = 25.0  # m, no gate while the predicted position sigma is larger
@@ -84,12 +85,14 @@ class FixConfig:
         check_range("robust_k", self.robust_k, gt=0)
         check_range("gate_chi2", self.gate_chi2, gt=0)
         check_range("gate_max_sigma_m", self.gate_max_sigma_m, gt=0)
-        if self.robust not in ROBUST_KERNELS:
-            from sibcl_fg.config import ConfigError
+        for key in ("robust", "batch_robust"):
+            value = getattr(self, key)
+            if value not in ROBUST_KERNELS and not (key == "batch_robust" and value == ""):
+                from sibcl_fg.config import ConfigError
 
-            raise ConfigError(
-                f"robust: expected one of {', '.join(ROBUST_KERNELS)}, got {self.robust!r}"
-            )
+                raise ConfigError(
+                    f"{key}: expected one of {', '.join(ROBUST_KERNELS)}, got {value!r}"
+                )
 
 
 @dataclass

@@ -45,14 +45,18 @@ def check_robust(cfg: FixConfig) -> None:
         raise ValueError(f"fix.robust must be one of {ROBUST_KERNELS}, got {cfg.robust!r}")
 
 
-def fix_noise(cov_body: np.ndarray, cfg: FixConfig) -> gtsam.noiseModel.Base:
-    """Gaussian noise of a fix wrapped in the configured M-estimator (width in sigmas)."""
+def fix_noise(
+    cov_body: np.ndarray, cfg: FixConfig, robust: str | None = None
+) -> gtsam.noiseModel.Base:
+    """Gaussian noise of a fix wrapped in the M-estimator ``robust`` (default: the configured
+    ``cfg.robust``; width ``cfg.robust_k`` in sigmas)."""
     base = gaussian(cov_body)
-    if cfg.robust == "cauchy":
+    robust = robust or cfg.robust
+    if robust == "cauchy":
         kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k)
-    elif cfg.robust == "huber":
+    elif robust == "huber":
         kernel = gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k)
-    elif cfg.robust == "gm":
+    elif robust == "gm":
         kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(cfg.robust_k)
     else:
         return base

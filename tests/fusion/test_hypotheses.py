@@ -336,3 +336,11 @@ def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
     gm = from_dict(FusionConfig, {"fallback": {"refit_inliers": False}, "fix": {"robust": "gm"}})
     e_gm = np.median(position_errors_m(solve_batch(gm, *args).poses, T_gt)[60:])
     assert e_gm < 0.15 and e_gm < 0.2 * e_pulled, (e_gm, e_pulled)
+    # fix.batch_robust sets the batch's kernel alone (the online pass keeps fix.robust)
+    bgm = from_dict(
+        FusionConfig, {"fallback": {"refit_inliers": False}, "fix": {"batch_robust": "gm"}}
+    )
+    e_bgm = np.median(position_errors_m(solve_batch(bgm, *args).poses, T_gt)[60:])
+    assert e_bgm == pytest.approx(e_gm)
+    with pytest.raises(ConfigError, match=r"batch_robust: expected one of"):
+        from_dict(FusionConfig, {"fix": {"batch_robust": "fancy"}})
