@@ -85,9 +85,9 @@ class FixConfig:
         check_range("robust_k", self.robust_k, gt=0)
         check_range("gate_chi2", self.gate_chi2, gt=0)
         check_range("gate_max_sigma_m", self.gate_max_sigma_m, gt=0)
-        for key in ("robust", "batch_robust"):
-            value = getattr(self, key)
-            if value not in ROBUST_KERNELS and not (key == "batch_robust" and value == ""):
+        # batch_robust "" is robust's kernel
+        for key, value in (("robust", self.robust), ("batch_robust", self.batch_robust or "none")):
+            if value not in ROBUST_KERNELS:
                 from sibcl_fg.config import ConfigError
 
                 raise ConfigError(

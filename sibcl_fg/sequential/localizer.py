@@ -535,9 +535,10 @@ class SequentialLocalizer:
             self.smoother = OnlineSmoother(self.run_cfg.fusion, rec.prior, cov0, first_frame=k)
         # at a restart the frame's fix was searched around the estimate its anchors refuted:
         # the restarted pass starts from the anchors alone (the next fix searches around them)
-        fix = rec.fix if rec.has_fix and not rec.relocalized else None
+        own = not rec.relocalized
+        fix = rec.fix if rec.has_fix and own else None
         alternatives = (rec.alternatives, rec.alternatives_cov) \
-            if len(rec.alternatives) and not rec.relocalized else None  # fmt: skip
+            if len(rec.alternatives) and own else None  # fmt: skip
         decision = self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
                                          failed=rec.fix_failed, quality=rec.fix_quality,
                                          alternatives=alternatives)  # fmt: skip

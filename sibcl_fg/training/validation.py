@@ -77,7 +77,7 @@ def drive_medians(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
             "n_frames": len(rs),
             "lateral_m": float(np.median(lat)),
             "longitudinal_m": float(np.median(lon)),
-            "position_m": float(np.median(pos)),
+            "position_m": position_median(rs),
             "yaw_deg": float(np.median(np.abs([r["yaw_deg"] for r in rs]))),
             "lost_pct": float(100.0 * np.count_nonzero(pos > LOST_M) / len(rs)),
         }
