@@ -146,10 +146,15 @@ def _candidates(
 
 
 def _graph(
-    cfg: FusionConfig, drive: _Drive, choice: np.ndarray, anchors: np.ndarray | None = None
+    cfg: FusionConfig,
+    drive: _Drive,
+    choice: np.ndarray,
+    anchors: np.ndarray | None = None,
+    kernel: str | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """Prior, odometry, the chosen fix of every frame (``choice`` -1: none) and the anchor
-    fixes of the frames in ``anchors`` (N,) bool."""
+    fixes of the frames in ``anchors`` (N,) bool, each in the M-estimator ``kernel`` (default:
+    the batch's, ``fix.batch_robust`` or ``fix.robust``)."""
     graph = gtsam.NonlinearFactorGraph()
     graph.add(drive.prior)
     for factor in drive.odometry:
@@ -163,12 +168,17 @@ def _graph(
     if anchors is not None:
         fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k]) for k in np.flatnonzero(anchors)]
     for k, T, C in fixes:
-        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix, cfg.fix.batch_robust or None)
+        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix, kernel or _kernel(cfg))
         if biased:
             graph.add(map_bias.fix_factor(int(k), pose2(T), noise))
         else:
             graph.add(gtsam.PriorFactorPose2(X(int(k)), pose2(T), noise))
     return graph
+
+
+def _kernel(cfg: FusionConfig) -> str:
+    """The batch's M-estimator of the fixes."""
+    return cfg.fix.batch_robust or cfg.fix.robust
 
 
 @dataclass
@@ -339,7 +349,15 @@ def _solve_from(
     # the first usable candidate (the fix itself unless it is unusable)
     choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
     graph = _graph(cfg, drive, choice)
-    sol = _optimise(cfg, drive, graph, start)
+    if cfg.map_bias.enabled and _kernel(cfg) == "gm":
+        # a bounded kernel gives the fixes of a shifted region no pull on its offset once they
+        # are a few sigmas off: reach the offsets under Cauchy first, then bound the costs
+        # (one step of graduated non-convexity; from the plain start gm stopped with the
+        # offset half found and 0.4 m of error outside the region, tests/fusion)
+        warm = _optimise(cfg, drive, _graph(cfg, drive, choice, kernel="cauchy"), start)
+        sol = _optimise(cfg, drive, graph, warm.poses, warm.offset)
+    else:
+        sol = _optimise(cfg, drive, graph, start)
     rounds = 0
     while drive.cand_pose.shape[1] > 1 and rounds < cfg.hypotheses.max_rounds:
         new = _nearest(drive, sol.in_map())

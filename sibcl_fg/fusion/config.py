@@ -51,12 +51,15 @@ class FixConfig:
     min_sigma_m: float = 0.05  # m, floor of each position sigma
     min_sigma_yaw_deg: float = 0.1  # deg, floor of the yaw sigma
     max_sigma_m: float = 5.0  # m, fixes with a larger position sigma are rejected
-    # cauchy | huber | gm | none. gm (Geman-McClure): a fix's cost is bounded, so a run of
-    # consistent wrong fixes (a repeated block) is dropped rather than met halfway by bending
-    # the odometry (validation drives: offline p95 downtown 202 0.79 -> 0.53 m, rural 203
-    # 0.55 -> 0.39 m, medians on par, but rural online p95 4.9 -> 12.7 m); not yet the default
+    # cauchy | huber | gm | none, the online pass's kernel. gm (Geman-McClure): a fix's cost
+    # is bounded, so a run of consistent wrong fixes (a repeated block) is dropped rather than
+    # met halfway by bending the odometry; online it let rural 203's p95 grow 4.9 -> 12.7 m
     robust: str = "cauchy"
-    batch_robust: str = ""  # the batch's kernel ("": robust's); the online pass keeps robust
+    # the batch's kernel (fusion.batch, also the online pass's causal rebatch; "": robust's).
+    # gm against cauchy on the six validation drives, offline median / p95 m: 202 0.28 / 0.79
+    # -> 0.25 / 0.66, 203 0.28 / 0.55 -> 0.25 / 0.71, 212 0.20 / 0.45 -> 0.18 / 0.38, 213
+    # 0.34 / 4.45 -> 0.30 / 0.82, 201 and 211 equal
+    batch_robust: str = "gm"
     robust_k: float = 2.0  # sigmas (whitened units), kernel width
     gate_chi2: float = 16.27  # Mahalanobis^2 gate (chi2 3 dof, 99.9 %), against the prediction
     gate_max_sigma_m: float = 25.0  # m, no gate while the predicted position sigma is larger

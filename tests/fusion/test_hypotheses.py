@@ -22,6 +22,8 @@ from sibcl_fg.fusion.simulate import (
 
 DT_S = 0.1
 PRIOR_COV = np.diag([1.0, 1.0, math.radians(5.0) ** 2])
+# the localizer's batch prior: the paper's +-10 m / +-30 deg box at frame 0 (prior_box_covariance)
+BOX_PRIOR_COV = np.diag([100.0 / 3, 100.0 / 3, math.radians(30.0) ** 2 / 3])
 N = 300
 
 
@@ -277,7 +279,8 @@ def test_anchors_refute_a_loop_locked_onto_a_wrong_drive():
     wrong_drive = _rigidly_moved(T_gt, 18.0, (8.0, -9.0))
     loop_fix = wrong_drive + rng.normal(0, [0.3, 0.3, 0.005], (N, 3))
     anchors = _anchors(rng, T_gt, cov)
-    args = (cfg, wrong_drive[0], PRIOR_COV, odom, dt, loop_fix, cov, use)
+    # the coarse box prior at the wrong start, as the localizer's batch has it
+    args = (cfg, wrong_drive[0], BOX_PRIOR_COV, odom, dt, loop_fix, cov, use)
     locked = solve_batch(*args, initial=wrong_drive)
     assert np.median(position_errors_m(locked.poses, T_gt)) > 5.0 and locked.referee == "off"
     res = solve_batch(*args, initial=wrong_drive, anchors=anchors)
@@ -305,7 +308,7 @@ def test_anchors_replace_fixes_that_are_too_few_to_trust():
     scattered = fix.copy()
     scattered[:, :2] += rng.uniform(-30, 30, (N, 2))
     prior = _rigidly_moved(T_gt, 20.0, (6.0, 6.0))[0]
-    res = solve_batch(cfg, prior, PRIOR_COV, odom, dt, scattered, cov, use,
+    res = solve_batch(cfg, prior, BOX_PRIOR_COV, odom, dt, scattered, cov, use,
                       anchors=_anchors(rng, T_gt, cov, outliers=0.1))  # fmt: skip
     assert res.referee == "anchors" and not res.fallback
     assert np.median(position_errors_m(res.poses, T_gt)) < 1.0
@@ -325,9 +328,11 @@ def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
     dt, use = np.full(n - 1, DT_S), np.ones(n, bool)
     # covariances as wide as the calibrated ones (sigma ~1.2 m): 10 m is only ~8 sigma
     args = (T_gt[0], PRIOR_COV, odom, dt, fix, 16.0 * cov, use)
-    off = from_dict(FusionConfig, {"fallback": {"refit_inliers": False}})
+    # Cauchy's cost grows without bound, so each outlier keeps pulling: the refit's premise
+    cauchy = {"robust": "cauchy", "batch_robust": "cauchy"}
+    off = from_dict(FusionConfig, {"fallback": {"refit_inliers": False}, "fix": cauchy})
     pulled = solve_batch(off, *args)
-    refit = solve_batch(FusionConfig(), *args)
+    refit = solve_batch(from_dict(FusionConfig, {"fix": cauchy}), *args)
     e_pulled = np.median(position_errors_m(pulled.poses, T_gt)[60:])
     e_refit = np.median(position_errors_m(refit.poses, T_gt)[60:])
     assert e_refit < 0.2 * e_pulled and e_refit < 0.15, (e_refit, e_pulled)
