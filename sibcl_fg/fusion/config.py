@@ -57,8 +57,8 @@ class FixConfig:
     robust: str = "cauchy"
     # the batch's kernel (fusion.batch, also the online pass's causal rebatch; "": robust's).
     # gm against cauchy on the six validation drives, offline median / p95 m: 202 0.28 / 0.79
-    # -> 0.25 / 0.66, 203 0.28 / 0.55 -> 0.25 / 0.71, 212 0.20 / 0.45 -> 0.18 / 0.38, 213
-    # 0.34 / 4.45 -> 0.30 / 0.82, 201 and 211 equal
+    # -> 0.25 / 0.66, 203 0.28 / 0.55 -> 0.25 / 0.71, 212 0.18 / 0.44 -> 0.18 / 0.38, 213
+    # 0.35 / 4.40 -> 0.30 / 0.82, 201 and 211 equal (README, sixth session)
     batch_robust: str = "gm"
     robust_k: float = 2.0  # sigmas (whitened units), kernel width
     gate_chi2: float = 16.27  # Mahalanobis^2 gate (chi2 3 dof, 99.9 %), against the prediction
