@@ -39,18 +39,27 @@ def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> di
             "yaw_median_deg": med("yaw"), "lost_pct": m.get("lost_pct")}  # fmt: skip
 
 
+TRAIN_IMAGE_SIZE = (416, 128)
+"""px (w, h): the campaign's training ground images, which its validations used until
+``data.val_sample.image_size`` set the evaluation's 624 x 192."""
+
+
 def source_of(entry: dict) -> str:
     """A validation line's source: ``train_val`` (the training's sizes; lines written before
     the protocol was logged) or ``val_<crop>px_<points>pts`` (``data.val_sample`` set), with
     ``_bnbatch`` when BatchNorm used each forward's statistics (``model.norm_stats=batch``) and
     ``_it<N>`` when the line logs the LM iterations it ran (``val_solver_iterations``; lines
-    without it ran the training's)."""
+    without it ran the training's), and ``_img<W>x<H>`` when the ground images were not
+    :data:`TRAIN_IMAGE_SIZE` (lines before the sixth session of 2026-12-24 validated at it)."""
     p = entry.get("protocol")
     if not p:
         return "train_val"
     suffix = "_bnbatch" if p.get("norm_stats") == "batch" else ""
     if p.get("solver_iterations") is not None:
         suffix += f"_it{int(p['solver_iterations'])}"
+    size = p.get("image_size")
+    if size is not None and tuple(size) != TRAIN_IMAGE_SIZE:
+        suffix += f"_img{int(size[0])}x{int(size[1])}"
     return f"val_{p['sat_size_px']}px_{p['n_points']}pts{suffix}"
 
 

@@ -30,7 +30,18 @@ def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
             **_val(40, 1.1, "val_rescore", norm_stats="batch", solver_iterations=20),
             "best_step": 30,
         },  # fmt: skip
-        _val(50, 0.9, norm_stats="batch", solver_iterations=20),
+        _val(50, 0.9, norm_stats="batch", solver_iterations=20, image_size=[416, 128]),
+        {
+            **_val(
+                55,
+                0.6,
+                "val_rescore",
+                norm_stats="batch",
+                solver_iterations=20,
+                image_size=[624, 192],
+            ),
+            "best_step": 50,
+        },  # fmt: skip
     ]
     log = tmp_path / "log.jsonl"
     log.write_text("".join(json.dumps(e) + "\n" for e in lines))
@@ -47,4 +58,5 @@ def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
         (30, "val_512px_5000pts_bnbatch", 1.2),
         (30, "val_512px_5000pts_bnbatch_it20", 1.1),
         (50, "val_512px_5000pts_bnbatch_it20", 0.9),
+        (50, "val_512px_5000pts_bnbatch_it20_img624x192", 0.6),
     ]
