@@ -1,7 +1,7 @@
 """End-to-end speed and accuracy of the sequential localizer on synthetic drives; print JSON.
 
     .venv/bin/python scripts/bench_smooth.py --data data/seq/downtown_302 [--data ...] \
-        [--modes odometry,single,offline] [--checkpoint PT] [--threads 2] [--out FILE] \
+        [--modes odometry,single,offline] [--checkpoint PT] [--threads N] [--out FILE] \
         [key=value ...]
 
 For each world (its first drive) and mode: frames, length, frames per second and the time per
@@ -74,13 +74,20 @@ def main() -> None:
     ap.add_argument("--data", nargs="+", required=True, help="world roots")
     ap.add_argument("--modes", default="offline")
     ap.add_argument("--checkpoint", default="")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch threads of the localizer (0: its torch_threads default)",
+    )
     ap.add_argument("--work", default="outputs/bench_smooth")
     ap.add_argument("--out", help="also write the JSON here")
     ap.add_argument("--label", default="", help="run folder suffix (scenarios: outliers, gap)")
     ap.add_argument("overrides", nargs="*", help="SmoothConfig key=value")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    if args.threads:
+        torch.set_num_threads(args.threads)  # the model's load; runs get torch_threads
+        args.overrides = [f"torch_threads={args.threads}", *args.overrides]
     model = path = None
     results = []
     for root in map(Path, args.data):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from sibcl_fg.sequential import (
     FRAMES_COLUMNS,
     TRAJECTORY_COLUMNS,
     SatFeatureCache,
+    SequentialLocalizer,
     calibrate_fixes,
     load_smooth_config,
     read_frames_csv,
@@ -85,6 +87,30 @@ def test_odometry_mode_writes_every_output(synth_root: Path, tmp_path: Path) -> 
     lf = LocalFrame(s["local_frame"]["lat0"], s["local_frame"]["lon0"], s["local_frame"]["alt0"])
     en = lf.to_local(float(rows[2]["lat"]), float(rows[2]["lon"]))
     assert abs(en[0] - cols["est_east_m"][2]) < 1e-3 and abs(en[1] - cols["est_north_m"][2]) < 1e-3
+
+
+def test_torch_threads_leave_a_core_to_the_odometry_process(
+    synth_root: Path, tmp_path: Path
+) -> None:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    threads = {
+        (mode, *extra): SequentialLocalizer(_cfg(synth_root, mode, *extra)).torch_threads()
+        for mode, *extra in [("offline",), ("offline", "odometry_process=false"), ("single",),
+                             ("online", "torch_threads=3")]
+    }  # fmt: skip
+    assert threads == {("offline",): max(1, cores - 1), ("offline", "odometry_process=false"):
+                       cores, ("single",): cores, ("online", "torch_threads=3"): 3}  # fmt: skip
+    # a run sets its threads and gives the caller's back
+    before = torch.get_num_threads()
+    torch.set_num_threads(1 if before != 1 else 2)
+    try:
+        mine = torch.get_num_threads()
+        smooth(_cfg(synth_root, "odometry", "torch_threads=3"), tmp_path / "t")
+        assert torch.get_num_threads() == mine
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ConfigError, match="torch_threads"):
+        _cfg(synth_root, "offline", "torch_threads=-1")
 
 
 @pytest.mark.parametrize("mode", ["online", "offline", "single"])

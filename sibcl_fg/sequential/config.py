@@ -53,6 +53,10 @@ class SmoothConfig:
     # register the scans in a second process, ahead of the fixes (same poses; on 2 cores
     # KISS-ICP's time hides behind the network's): false registers them in this process
     odometry_process: bool = True
+    # torch threads of the main process (0: the cores less one while the odometry process
+    # runs, else all; on 2 cores 1 thread ran 3.8 frames/s against 2.4 with 2, which fought
+    # KISS-ICP's process for the cores)
+    torch_threads: int = 0
     fusion: FusionConfig = field(default_factory=FusionConfig)
     sat_tiles: str = "tiles"  # XYZ tile folder (relative to root, or absolute)
     sat_zoom: int = 18  # slippy-map zoom of the tiles
@@ -120,6 +124,7 @@ class SmoothConfig:
         if self.stop is not None and self.stop <= self.start:
             raise ConfigError(f"stop: must be > start ({self.start}), got {self.stop}")
         check_range("step", self.step, ge=1)
+        check_range("torch_threads", self.torch_threads, ge=0, le=1024)
         check_range("fix_outlier_fraction", self.fix_outlier_fraction, ge=0, le=1)
         check_range("checkpoint_every_frames", self.checkpoint_every_frames, ge=0)
         check_range("fix_frames", self.fix_frames, ge=1, le=50)

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -176,24 +177,38 @@ class SequentialLocalizer:
         """Localize every selected frame of the drive, write the outputs into ``out_dir``;
         returns the summary (also ``summary.json``). ``resume``: go on from the progress a
         killed run left in ``out_dir``."""
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.torch_threads())
         try:
-            self._open(Path(out_dir), resume)
-            for index in self._remaining():
-                fr = self._load(index)
-                if fr is not None:
-                    rec = self._truth(fr)
-                    delta = self._odometry(fr, rec)
-                    self._prior(rec, delta)
-                    self._fix(fr, rec)
-                    self._fuse(rec)
-                    self.state.records.append(rec)
-                self._advance()
+            try:
+                self._open(Path(out_dir), resume)
+                for index in self._remaining():
+                    fr = self._load(index)
+                    if fr is not None:
+                        rec = self._truth(fr)
+                        delta = self._odometry(fr, rec)
+                        self._prior(rec, delta)
+                        self._fix(fr, rec)
+                        self._fuse(rec)
+                        self.state.records.append(rec)
+                    self._advance()
+            finally:
+                self._close_odometry()
+            self._batch_smooth()
+            result = self._evaluate()
+            self._write(result)
         finally:
-            self._close_odometry()
-        self._batch_smooth()
-        result = self._evaluate()
-        self._write(result)
+            torch.set_num_threads(before)
         return result.summary
+
+    def torch_threads(self) -> int:
+        """The main process's torch threads for this run (``torch_threads``; 0: the cores
+        less one while KISS-ICP registers in its own process, else all cores)."""
+        if self.cfg.torch_threads:
+            return self.cfg.torch_threads
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        ahead = self.mode.odometry and self.cfg.odometry_process
+        return max(1, (cores or 1) - (1 if ahead else 0))
 
     # ------------------------------------------------------------------ opening
     def _open(self, out: Path, resume: bool) -> None:
