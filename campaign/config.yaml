@@ -86,6 +86,9 @@ data:
   val_sample:
     n_points: 5000
     sat_size_px: 512
+    image_size:
+    - 624
+    - 192
 optim:
   lr: 1.0e-05
   betas:
