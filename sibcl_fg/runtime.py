@@ -5,13 +5,16 @@ nccl on CUDA, gloo on CPU) and returns a :class:`DistContext` (rank, world size,
 without torchrun it is a single-process context. :func:`resolve_device` turns a config's
 ``device`` string (``auto``, ``cpu``, ``cuda``, ``cuda:N``, ``mps``) into a ``torch.device``;
 :func:`check_device` refuses any other string where a config is loaded.
-``evaluate``, ``train`` and ``smooth`` share them.
+``evaluate``, ``train`` and ``smooth`` share them. :func:`available_cores` counts the cores
+this process may run on and :func:`torch_threads` sets torch's threads for a block.
 """
 
 from __future__ import annotations
 
 import os
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -102,4 +105,30 @@ def setup_distributed(device: str = "auto") -> DistContext:
     return DistContext(dist.get_rank(), dist.get_world_size(), local, dev, owns)
 
 
-__all__ = ["DEVICES", "DistContext", "check_device", "resolve_device", "setup_distributed"]
+def available_cores() -> int:
+    """The cores this process may run on (its CPU affinity where the OS has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1  # pragma: no cover (not Linux)
+
+
+@contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` inside the block, the caller's restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+__all__ = [
+    "DEVICES",
+    "DistContext",
+    "available_cores",
+    "check_device",
+    "resolve_device",
+    "setup_distributed",
+    "torch_threads",
+]

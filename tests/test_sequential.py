@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import torch
 from sibcl_fg.config import ConfigError
 from sibcl_fg.data.oxts import DataError
 from sibcl_fg.models import ModelConfig, SIBCLModel
+from sibcl_fg.runtime import available_cores
 from sibcl_fg.sequential import (
     FRAMES_COLUMNS,
     TRAJECTORY_COLUMNS,
@@ -92,7 +92,7 @@ def test_odometry_mode_writes_every_output(synth_root: Path, tmp_path: Path) -> 
 def test_torch_threads_leave_a_core_to_the_odometry_process(
     synth_root: Path, tmp_path: Path
 ) -> None:
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    cores = available_cores()
     threads = {
         (mode, *extra): SequentialLocalizer(_cfg(synth_root, mode, *extra)).torch_threads()
         for mode, *extra in [("offline",), ("offline", "odometry_process=false"), ("single",),

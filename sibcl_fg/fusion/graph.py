@@ -41,8 +41,11 @@ def gaussian(cov_body: np.ndarray) -> gtsam.noiseModel.Gaussian:
 
 
 def check_robust(cfg: FixConfig) -> None:
-    if cfg.robust not in ROBUST_KERNELS:
-        raise ValueError(f"fix.robust must be one of {ROBUST_KERNELS}, got {cfg.robust!r}")
+    """Both kernels of ``cfg`` known (a config changed after its checks; ``fix_noise`` would
+    take an unknown name for none)."""
+    for key, value in (("robust", cfg.robust), ("batch_robust", cfg.batch_robust or "none")):
+        if value not in ROBUST_KERNELS:
+            raise ValueError(f"fix.{key} must be one of {ROBUST_KERNELS}, got {value!r}")
 
 
 def fix_noise(

@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,6 +47,7 @@ from sibcl_fg.fusion.calibration import apply_calibration
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
 from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
+from sibcl_fg.runtime import available_cores, torch_threads
 
 from . import progress as P
 from .config import SmoothConfig
@@ -177,9 +177,7 @@ class SequentialLocalizer:
         """Localize every selected frame of the drive, write the outputs into ``out_dir``;
         returns the summary (also ``summary.json``). ``resume``: go on from the progress a
         killed run left in ``out_dir``."""
-        before = torch.get_num_threads()
-        torch.set_num_threads(self.torch_threads())
-        try:
+        with torch_threads(self.torch_threads()):
             try:
                 self._open(Path(out_dir), resume)
                 for index in self._remaining():
@@ -197,8 +195,6 @@ class SequentialLocalizer:
             self._batch_smooth()
             result = self._evaluate()
             self._write(result)
-        finally:
-            torch.set_num_threads(before)
         return result.summary
 
     def torch_threads(self) -> int:
@@ -206,9 +202,8 @@ class SequentialLocalizer:
         less one while KISS-ICP registers in its own process, else all cores)."""
         if self.cfg.torch_threads:
             return self.cfg.torch_threads
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
         ahead = self.mode.odometry and self.cfg.odometry_process
-        return max(1, (cores or 1) - (1 if ahead else 0))
+        return max(1, available_cores() - (1 if ahead else 0))
 
     # ------------------------------------------------------------------ opening
     def _open(self, out: Path, resume: bool) -> None:

@@ -349,3 +349,7 @@ def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
     assert e_bgm == pytest.approx(e_gm)
     with pytest.raises(ConfigError, match=r"batch_robust: expected one of"):
         from_dict(FusionConfig, {"fix": {"batch_robust": "fancy"}})
+    # a config changed after its checks is refused too, not solved without a kernel
+    bgm.fix.batch_robust = "fancy"
+    with pytest.raises(ValueError, match=r"fix.batch_robust must be one of"):
+        solve_batch(bgm, *args)
