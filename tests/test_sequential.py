@@ -477,6 +477,104 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
     assert not r.relocalized and np.isfinite(r.anchor_m2)
 
 
+def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> None:
+    """The anchors agree on a place 11 m east of the truth (a repetitive road) while the loop,
+    4 m west of it, keeps gating (or passing over for an alternative) first fixes at the
+    truth: those dissenting fixes speak against the anchors, so the loop is not restarted
+    there; when the dissent points where the anchors do, the loop restarts; without the
+    check it restarts at the anchors."""
+    import math
+
+    from sibcl_fg.fusion.se2 import compose
+    from sibcl_fg.fusion.simulate import curvy_path
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+    from sibcl_fg.sequential.records import FrameRecord
+
+    T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=5)
+
+    def moved(east_m: float) -> np.ndarray:  # the drive moved rigidly east by east_m
+        return compose(np.broadcast_to([east_m, 0.0, 0.0], T_gt.shape), T_gt)
+
+    behind, anchors = moved(-4.0), moved(11.0)
+
+    def run(dissent_at: np.ndarray, check: bool = True) -> list[int]:
+        loc = SequentialLocalizer.__new__(SequentialLocalizer)
+        loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
+                                             anchor_dissent_check=check)  # fmt: skip
+        loc.state = P.Progress({})
+        loc.smoother = "the online smoother"
+        restarted = []
+        for k in range(40):
+            r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
+            r.prior, r.prior_cov = behind[k].copy(), np.diag([0.04, 0.04, 1e-4])
+            if k % 10 == 0 and k > 0:
+                r.anchor, r.anchor_cov = anchors[k].copy(), np.diag([0.1, 0.1, 1e-4])
+            loc._judge_anchor(r)
+            if r.relocalized:
+                assert r.restarted_by == "anchors"
+                restarted.append(k)
+                loc.smoother = "restarted"
+            r.est, r.est_cov = behind[k].copy(), r.prior_cov.copy()
+            r.fix, r.fix_cov, r.fix_failed = dissent_at[k].copy(), np.diag([0.1, 0.1, 1e-4]), False
+            # the loop gates every third first fix and uses an alternative near itself instead
+            r.status, r.hypothesis = ("gate", 0) if k % 3 == 0 else ("used", 1)
+            loc.state.records.append(r)
+        return restarted
+
+    assert run(T_gt) == []  # the dissent sits at the truth, not at the anchors
+    assert run(anchors) == [30]  # the dissent agrees with the anchors
+    assert run(T_gt, check=False) == [30]
+    assert math.isclose(SmoothConfig().anchor_relocalize_after, 3)
+
+
+def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
+    """The loop, 4 m west of the truth, follows alternatives near itself while from frame 15
+    on the search's first fixes sit at the truth: once more than twice as many of the latest
+    20 frames dissent as agree with the loop (frame 28: 14 against 6), the online smoother
+    restarts at them; first fixes scattered about the loop, or the restart turned off,
+    restart nothing."""
+    from sibcl_fg.fusion.se2 import compose
+    from sibcl_fg.fusion.simulate import curvy_path
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+    from sibcl_fg.sequential.records import FrameRecord
+
+    T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=5)
+    behind = compose(np.broadcast_to([-4.0, 0.0, 0.0], T_gt.shape), T_gt)
+    rng = np.random.default_rng(0)
+    scattered = behind + np.c_[rng.uniform(-8, 8, (40, 2)), np.zeros(40)]
+
+    def run(first: np.ndarray, n: int = 10) -> list[tuple[int, np.ndarray]]:
+        loc = SequentialLocalizer.__new__(SequentialLocalizer)
+        loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=0, dissent_relocalize_after=n)
+        loc.state = P.Progress({})
+        loc.smoother = "the online smoother"
+        restarted = []
+        for k in range(40):
+            r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
+            r.prior, r.prior_cov = behind[k].copy(), np.diag([0.04, 0.04, 1e-4])
+            r.fix = (first[k] if k >= 15 else behind[k]).copy()
+            r.fix_cov, r.fix_failed = np.diag([0.1, 0.1, 1e-4]), False
+            loc._judge_dissent(r)
+            if r.relocalized:
+                assert r.restarted_by == "fixes"
+                restarted.append((k, r.prior.copy()))
+                loc.smoother = "restarted"
+            r.est = r.prior.copy()
+            loc.state.records.append(r)
+        return restarted
+
+    restarts = run(T_gt)
+    # the window starts afresh after a restart; this stub's priors stay wrong, so ten more
+    # dissenting frames (29-38, none agreeing) restart it again
+    assert [k for k, _ in restarts] == [28, 38]
+    assert np.hypot(*(restarts[0][1] - T_gt[28])[:2]) < 0.05
+    assert run(scattered) == [] and run(T_gt, n=0) == []
+
+
 def test_a_restarted_online_pass_leaves_out_the_fix_searched_around_the_refuted_estimate():
     """At a frame whose anchors refuted the online estimate, the frame's fix was searched around
     that estimate: the restarted smoother starts from the anchors alone (the frame's fix is

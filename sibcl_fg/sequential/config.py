@@ -102,6 +102,20 @@ class SmoothConfig:
     anchor_relocalize_after: int = 3
     anchor_agree_m: float = 3.0  # m
     anchor_agree_deg: float = 5.0  # deg
+    # online: no restart at refuting anchors that the loop's own dissent contradicts: when at
+    # least anchor_relocalize_after of the latest 2 anchor_every_frames frames had a first fix
+    # the loop gated or passed over for an alternative, the restart must explain those fixes
+    # better (Cauchy cost) than the online estimates did (anchors that agree on a wrong
+    # place along a repetitive road, while the loop's strongest modes point elsewhere)
+    anchor_dissent_check: bool = True
+    # online: among the latest 2 N frames since the last restart, N whose first fix (the
+    # search's strongest mode) disagrees with the prediction (Mahalanobis^2 over
+    # fusion.fix.gate_chi2) and agree with each other (one rigid correction within
+    # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
+    # prediction, restart the online smoother at them, pooled: a loop that follows
+    # alternatives near its wrong estimate while the strongest modes point elsewhere
+    # (N frames; 0: never)
+    dissent_relocalize_after: int = 10
     # online: every N frames the causal batch (fusion.batch.solve_batch over the latest
     # rebatch_window_frames frames done: every fix weighed, gated ones too, the anchors as
     # referee, refit on the inliers) solves the past again; when its newest pose disagrees
@@ -132,6 +146,7 @@ class SmoothConfig:
         check_range("anchor_every_frames", self.anchor_every_frames, ge=0)
         check_range("anchor_warmup_frames", self.anchor_warmup_frames, ge=0, le=100_000)
         check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
+        check_range("dissent_relocalize_after", self.dissent_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
         check_range("rebatch_every_frames", self.rebatch_every_frames, ge=0, le=100_000)

@@ -44,6 +44,7 @@ from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
 from sibcl_fg.fusion.anchors import fix_cost, mahalanobis2, refuting_anchors, restart_pose
 from sibcl_fg.fusion.calibration import apply_calibration
+from sibcl_fg.fusion.se2 import between, compose
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
 from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
@@ -494,6 +495,8 @@ class SequentialLocalizer:
             return
         t0 = time.perf_counter()
         self._judge_anchor(rec)
+        if not rec.relocalized:
+            self._judge_dissent(rec)
         decision = self._correct(rec, len(self.state.records))
         if rec.status not in NO_FIX_STATUSES or decision.used:
             rec.status = decision.reason
@@ -531,11 +534,87 @@ class SequentialLocalizer:
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
             pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_agree_m)
+            if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
+                return
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
                         "restarting it at them", rec.name, int(support.sum()),
                         float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
             rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
+            rec.restarted_by = "anchors"
             self.smoother = None
+
+    def _first_fix_m2(self, rec: FrameRecord) -> float:
+        """Mahalanobis^2 of the frame's first fix (the search's strongest mode) to its
+        prediction (NaN without a fix or a prediction covariance)."""
+        if not rec.has_fix or rec.fix_failed or rec.prior_cov is None:
+            return math.nan
+        C_fix = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix)
+        return mahalanobis2(rec.fix, rec.prior, rec.prior_cov + C_fix)
+
+    def _judge_dissent(self, rec: FrameRecord) -> None:
+        """When the first fixes of the latest 2 ``dissent_relocalize_after`` frames since the
+        last restart (``rec`` the newest) refute the loop as anchors would
+        (:func:`refuting_anchors` on the first fixes against their predictions), restart the
+        online smoother at them pooled (``rec.relocalized``; the next :meth:`_correct` starts
+        it). A loop that follows alternatives near a wrong estimate is gated by none of them."""
+        n, cfg = self.cfg.dissent_relocalize_after, self.cfg
+        if not n or not rec.has_fix or rec.prior_cov is None:
+            return
+        recent = [rec]
+        for r in reversed(self.state.records):
+            if len(recent) == 2 * n or r.relocalized or r.rebatched:
+                break
+            if r.has_fix and not r.fix_failed and r.prior_cov is not None:
+                recent.append(r)
+        if len(recent) < n:
+            return
+        recent.reverse()
+        gate = self.run_cfg.fusion.fix.gate_chi2
+        m2 = np.array([self._first_fix_m2(r) for r in recent])
+        if not m2[-1] > gate:
+            return
+        ests, fixes = stack(recent, "prior"), stack(recent, "fix")
+        support = refuting_anchors(ests, fixes, m2 > gate, cfg.anchor_agree_m,
+                                   cfg.anchor_agree_deg, n)  # fmt: skip
+        if support is None:
+            return
+        # no sigma floor (anchors get anchor_agree_m): these fixes come from many frames
+        # along the road, and a restart as vague as 3 m would widen the next search onto the
+        # repeated modes of a periodic road (~10 m apart)
+        C_fix = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix)
+        pose, cov = restart_pose(ests, fixes, support, C_fix)
+        log.warning("frame %s: the first fixes of %d of the latest %d frames refute the online "
+                    "estimate (%.1f m off): restarting it at them", rec.name,
+                    int(support.sum()), len(recent),
+                    float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
+        rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
+        rec.restarted_by = "fixes"
+        self.smoother = None
+
+    def _dissent_contradicts(self, pose: np.ndarray, rec: FrameRecord) -> bool:
+        """True when the loop's recent dissent speaks against restarting at ``pose`` (the
+        newest frame ``rec``): the first fixes of the latest 2 ``anchor_every_frames`` frames
+        that the loop gated or passed over for an alternative (at least
+        ``anchor_relocalize_after`` of them) are explained no better by ``pose``, carried to
+        their frames by the loop's motion, than by the online estimates. Without such dissent
+        (a loop whose fixes all agree with it) the anchors decide alone."""
+        cfg, fcfg = self.cfg, self.run_cfg.fusion.fix
+        window = self.state.records[-2 * max(cfg.anchor_every_frames, 1) :]
+        dissent = [r for r in window if self._first_fix_m2(r) > fcfg.gate_chi2]
+        if len(dissent) < max(cfg.anchor_relocalize_after, 1):
+            return False
+        fixes, est = stack(dissent, "fix"), stack(dissent, "est")
+        covs = fix_covariance(stack(dissent, "fix_cov"), fcfg)
+        moved = compose(np.broadcast_to(pose, est.shape),
+                        between(np.broadcast_to(rec.prior, est.shape), est))  # fmt: skip
+        cost_restart = fix_cost(moved, fixes, covs, fcfg.robust_k)
+        cost_online = fix_cost(est, fixes, covs, fcfg.robust_k)
+        if cost_restart < cost_online:
+            return False
+        log.info("frame %s: anchors refute the online estimate, but the loop's %d dissenting "
+                 "fixes contradict them (cost %.1f at the anchors, %.1f online): no restart",
+                 rec.name, len(dissent), cost_restart, cost_online)  # fmt: skip
+        return True
 
     def _correct(self, rec: FrameRecord, k: int) -> FixDecision:
         """The online smoother's update of ``rec``'s node (record ``k``) with its fix

@@ -67,7 +67,10 @@ class FrameRecord:
     anchor: np.ndarray = field(default_factory=_nan3)
     anchor_cov: np.ndarray = field(default_factory=_nan33)
     anchor_m2: float = float("nan")  # its Mahalanobis^2 to the online prediction
-    relocalized: bool = False  # the online smoother restarted at this frame's anchor
+    relocalized: bool = False  # the online smoother restarted at this frame
+    # what restarted it: "anchors" (its refuting anchors) or "fixes" (the loop's own
+    # dissenting first fixes, SmoothConfig.dissent_relocalize_after); "" when not restarted
+    restarted_by: str = ""
     # the causal batch's pose and world covariance of the frame before, which the online
     # smoother restarted from before this frame's prediction (SmoothConfig.
     # rebatch_every_frames); NaN: no restart

@@ -105,14 +105,16 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
             "every_frames": cfg.anchor_every_frames,
             "warmup_frames": cfg.anchor_warmup_frames,
             "n": int(np.isfinite(anchor).all(1).sum()),
-            "relocalizations": [x.name for x in records if x.relocalized],
+            "relocalizations": [x.name for x in records if x.restarted_by == "anchors"],
             "metrics": trajectory_metrics(anchor, gt),
         }
     if fused:
         summary["online_restarts"] = {
             "rebatch_every_frames": cfg.rebatch_every_frames,
             "rebatch": [x.name for x in records if x.rebatched],
-            "anchors": [x.name for x in records if x.relocalized],
+            "anchors": [x.name for x in records if x.restarted_by == "anchors"],
+            "dissent_relocalize_after": cfg.dissent_relocalize_after,
+            "fixes": [x.name for x in records if x.restarted_by == "fixes"],
         }
     if r.sat_cache is not None:
         summary["sat_cache"] = dict(r.sat_cache)
