@@ -533,8 +533,8 @@ def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
     """The loop, 4 m west of the truth, follows alternatives near itself while from frame 15
     on the search's first fixes sit at the truth: once more than twice as many of the latest
     20 frames dissent as agree with the loop (frame 28: 14 against 6), the online smoother
-    restarts at them; first fixes scattered about the loop, or the restart turned off,
-    restart nothing."""
+    restarts at them; first fixes scattered about the loop, a loop only 2 m off, or the
+    restart turned off, restart nothing."""
     from sibcl_fg.fusion.se2 import compose
     from sibcl_fg.fusion.simulate import curvy_path
     from sibcl_fg.sequential import progress as P
@@ -543,11 +543,10 @@ def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
     from sibcl_fg.sequential.records import FrameRecord
 
     T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=5)
-    behind = compose(np.broadcast_to([-4.0, 0.0, 0.0], T_gt.shape), T_gt)
     rng = np.random.default_rng(0)
-    scattered = behind + np.c_[rng.uniform(-8, 8, (40, 2)), np.zeros(40)]
 
-    def run(first: np.ndarray, n: int = 10) -> list[tuple[int, np.ndarray]]:
+    def run(first: np.ndarray, n: int = 10, off_m: float = 4.0) -> list[tuple[int, np.ndarray]]:
+        behind = compose(np.broadcast_to([-off_m, 0.0, 0.0], T_gt.shape), T_gt)
         loc = SequentialLocalizer.__new__(SequentialLocalizer)
         loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=0, dissent_relocalize_after=n)
         loc.state = P.Progress({})
@@ -572,7 +571,10 @@ def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
     # dissenting frames (29-38, none agreeing) restart it again
     assert [k for k, _ in restarts] == [28, 38]
     assert np.hypot(*(restarts[0][1] - T_gt[28])[:2]) < 0.05
+    scattered = T_gt + np.c_[rng.uniform(-12, 4, (40, 2)), np.zeros(40)]
     assert run(scattered) == [] and run(T_gt, n=0) == []
+    # a loop 2 m off is the robust kernels' to pull back: no restart under anchor_agree_m
+    assert run(T_gt, off_m=2.0) == []
 
 
 def test_a_restarted_online_pass_leaves_out_the_fix_searched_around_the_refuted_estimate():

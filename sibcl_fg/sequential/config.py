@@ -104,7 +104,8 @@ class SmoothConfig:
     anchor_agree_deg: float = 5.0  # deg
     # online: no restart at refuting anchors that the loop's own dissent contradicts: when at
     # least anchor_relocalize_after of the latest 2 anchor_every_frames frames had a first fix
-    # the loop gated or passed over for an alternative, the restart must explain those fixes
+    # (the search's strongest mode) outside the gate of its prediction, whether the loop then
+    # gated it or used an alternative, the restart must explain those fixes
     # better (Cauchy cost) than the online estimates did (anchors that agree on a wrong
     # place along a repetitive road, while the loop's strongest modes point elsewhere)
     anchor_dissent_check: bool = True
@@ -112,7 +113,8 @@ class SmoothConfig:
     # search's strongest mode) disagrees with the prediction (Mahalanobis^2 over
     # fusion.fix.gate_chi2) and agree with each other (one rigid correction within
     # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
-    # prediction, restart the online smoother at them, pooled: a loop that follows
+    # prediction, restart the online smoother at them, pooled, when that is at least
+    # anchor_agree_m from the prediction (less is the robust kernels'): a loop that follows
     # alternatives near its wrong estimate while the strongest modes point elsewhere
     # (N frames; 0: never)
     dissent_relocalize_after: int = 10

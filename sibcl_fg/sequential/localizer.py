@@ -583,6 +583,8 @@ class SequentialLocalizer:
         # repeated modes of a periodic road (~10 m apart)
         C_fix = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix)
         pose, cov = restart_pose(ests, fixes, support, C_fix)
+        if np.hypot(*(pose - rec.prior)[:2]) < cfg.anchor_agree_m:
+            return  # metre-level disagreement is the robust kernels' (a restart drops history)
         log.warning("frame %s: the first fixes of %d of the latest %d frames refute the online "
                     "estimate (%.1f m off): restarting it at them", rec.name,
                     int(support.sum()), len(recent),
@@ -594,7 +596,7 @@ class SequentialLocalizer:
     def _dissent_contradicts(self, pose: np.ndarray, rec: FrameRecord) -> bool:
         """True when the loop's recent dissent speaks against restarting at ``pose`` (the
         newest frame ``rec``): the first fixes of the latest 2 ``anchor_every_frames`` frames
-        that the loop gated or passed over for an alternative (at least
+        outside the gate of their predictions, gated or passed over for an alternative (at least
         ``anchor_relocalize_after`` of them) are explained no better by ``pose``, carried to
         their frames by the loop's motion, than by the online estimates. Without such dissent
         (a loop whose fixes all agree with it) the anchors decide alone."""
