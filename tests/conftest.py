@@ -11,15 +11,22 @@ was made with other arguments).
 ``sibcl_grid_root``: the same world's satellite as SIBCL grid tiles (``satmap_18/``,
 ``raw_data/kitti_split/``, ``raw_data/<date>`` symlinked to the world's drives), written by
 :func:`sibcl_fg.synth.sibcl_layout.write_sibcl_grid`.
+
+``run_script``: runs ``scripts/<name>`` with this Python (the script tests).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+
+REPO = Path(__file__).resolve().parents[1]
 
 SYNTH_ARGS = {
     "style": "suburb",
@@ -95,3 +102,15 @@ def synth_town(synth_world: dict):
     town = generate_town(TownConfig(**main["config"]))
     lf = main["local_frame"]
     return town, LocalFrame(lf["lat0_deg"], lf["lon0_deg"], lf["alt0_m"])
+
+
+@pytest.fixture(scope="session")
+def run_script() -> Callable[..., subprocess.CompletedProcess]:
+    """``run_script("name.py", *args)``: ``scripts/name.py`` run with this Python, the args as
+    strings, stdout and stderr captured as text."""
+
+    def run(name: str, *args: object) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, str(REPO / "scripts" / name), *map(str, args)],
+                              capture_output=True, text=True)  # fmt: skip
+
+    return run

@@ -5,21 +5,12 @@ is refused in one line before anything is written."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import torch
 
 from sibcl_fg.checkpoint import load_checkpoint, save_checkpoint
 from sibcl_fg.models import ModelConfig
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _run(*args: str | Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "bundle_model.py"),
-                           *map(str, args)], capture_output=True, text=True)  # fmt: skip
 
 
 def _checkpoint(path: Path) -> Path:
@@ -29,14 +20,15 @@ def _checkpoint(path: Path) -> Path:
                            train_config={"batch_size": 3})  # fmt: skip
 
 
-def test_candidate_bundle_in_out_dir(tmp_path):
+def test_candidate_bundle_in_out_dir(tmp_path, run_script):
     ckpt = _checkpoint(tmp_path / "run" / "best.pt")
     out = tmp_path / "cand"
     out.mkdir()
     metrics = tmp_path / "metrics.json"
     metrics.write_text(json.dumps({"lateral": 0.2}))
-    res = _run(ckpt, "--out-dir", out, "--name", "cand", "--model", "solver.iterations=20",
-               "norm_stats=batch", "--eval", f"val={metrics}")  # fmt: skip
+    res = run_script("bundle_model.py", ckpt, "--out-dir", out, "--name", "cand", "--model",
+                     "solver.iterations=20", "norm_stats=batch", "--eval",
+                     f"val={metrics}")  # fmt: skip
     assert res.returncode == 0, res.stderr
     bundle = load_checkpoint(out / "cand.pt")
     assert "optimizer" not in bundle and bundle["step"] == 11
@@ -51,9 +43,9 @@ def test_candidate_bundle_in_out_dir(tmp_path):
         assert torch.equal(bundle["model"][k], v)
 
 
-def test_missing_out_dir_is_refused_in_one_line(tmp_path):
+def test_missing_out_dir_is_refused_in_one_line(tmp_path, run_script):
     ckpt = _checkpoint(tmp_path / "best.pt")
-    res = _run(ckpt, "--out-dir", tmp_path / "nope")
+    res = run_script("bundle_model.py", ckpt, "--out-dir", tmp_path / "nope")
     assert res.returncode != 0
     assert res.stderr.strip() == f"--out-dir {tmp_path / 'nope'}: not a folder"
     assert not (tmp_path / "nope").exists()

@@ -5,11 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
-from pathlib import Path
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _val(step: int, pos: float, kind: str = "val", **protocol) -> dict:
@@ -20,7 +15,7 @@ def _val(step: int, pos: float, kind: str = "val", **protocol) -> dict:
     return e
 
 
-def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
+def test_sources_per_protocol_and_rescore_at_best_step(tmp_path, run_script):
     lines = [
         {"kind": "train", "step": 10, "time": 360.0},
         _val(10, 2.0),  # before the protocol was logged
@@ -46,9 +41,7 @@ def test_sources_per_protocol_and_rescore_at_best_step(tmp_path):
     log = tmp_path / "log.jsonl"
     log.write_text("".join(json.dumps(e) + "\n" for e in lines))
     out = tmp_path / "curve.csv"
-    res = subprocess.run([sys.executable, str(REPO / "scripts" / "campaign_curve.py"),
-                          "--log", str(log), "--out", str(out), "--png",
-                          str(tmp_path / "c.png")], capture_output=True, text=True)  # fmt: skip
+    res = run_script("campaign_curve.py", "--log", log, "--out", out, "--png", tmp_path / "c.png")
     assert res.returncode == 0, res.stderr
     rows = [(int(r["step"]), r["source"], float(r["position_median_m"]))
             for r in csv.DictReader(open(out, newline=""))]  # fmt: skip

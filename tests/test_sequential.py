@@ -8,6 +8,7 @@ import csv
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -429,6 +430,19 @@ def test_anchor_fixes_are_the_single_frame_fixes_and_reach_the_batch(
     assert "anchors" not in s0 and s["anchors"]["every_frames"] == 2
 
 
+def _judging_stub(cfg: Any) -> Any:
+    """A localizer with no frame done, judging anchors and first fixes under ``cfg`` (a
+    :class:`SmoothConfig`); its smoother is a placeholder the judges only set to None."""
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+
+    loc = SequentialLocalizer.__new__(SequentialLocalizer)
+    loc.cfg = loc.run_cfg = cfg
+    loc.state = P.Progress({})
+    loc.smoother = "the online smoother"
+    return loc
+
+
 def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
     """The online loop locked onto a drive moved 15 deg / 7 m: the third anchor in a row that
     disagrees with it (and with the same correction as the two before) restarts the online
@@ -437,17 +451,12 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
 
     from sibcl_fg.fusion.se2 import compose
     from sibcl_fg.fusion.simulate import curvy_path
-    from sibcl_fg.sequential import progress as P
     from sibcl_fg.sequential.config import SmoothConfig
-    from sibcl_fg.sequential.localizer import SequentialLocalizer
     from sibcl_fg.sequential.records import FrameRecord
 
     T_gt = curvy_path(60, 0.1, speed_mps=8.0, seed=5)
     wrong = compose(np.broadcast_to([7.0, 0.0, math.radians(15.0)], T_gt.shape), T_gt)
-    loc = SequentialLocalizer.__new__(SequentialLocalizer)
-    loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=10)
-    loc.state = P.Progress({})
-    loc.smoother = "the online smoother"
+    loc = _judging_stub(SmoothConfig(anchor_every_frames=10))
     restarted = []
     for k in range(60):
         r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
@@ -487,9 +496,7 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
 
     from sibcl_fg.fusion.se2 import compose
     from sibcl_fg.fusion.simulate import curvy_path
-    from sibcl_fg.sequential import progress as P
     from sibcl_fg.sequential.config import SmoothConfig
-    from sibcl_fg.sequential.localizer import SequentialLocalizer
     from sibcl_fg.sequential.records import FrameRecord
 
     T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=5)
@@ -500,11 +507,8 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
     behind, anchors = moved(-4.0), moved(11.0)
 
     def run(dissent_at: np.ndarray, check: bool = True) -> list[int]:
-        loc = SequentialLocalizer.__new__(SequentialLocalizer)
-        loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
-                                             anchor_dissent_check=check)  # fmt: skip
-        loc.state = P.Progress({})
-        loc.smoother = "the online smoother"
+        loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
+                                          anchor_dissent_check=check))  # fmt: skip
         restarted = []
         for k in range(40):
             r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
@@ -537,9 +541,7 @@ def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
     restart turned off, restart nothing."""
     from sibcl_fg.fusion.se2 import compose
     from sibcl_fg.fusion.simulate import curvy_path
-    from sibcl_fg.sequential import progress as P
     from sibcl_fg.sequential.config import SmoothConfig
-    from sibcl_fg.sequential.localizer import SequentialLocalizer
     from sibcl_fg.sequential.records import FrameRecord
 
     T_gt = curvy_path(40, 0.1, speed_mps=8.0, seed=5)
@@ -547,10 +549,7 @@ def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:
 
     def run(first: np.ndarray, n: int = 10, off_m: float = 4.0) -> list[tuple[int, np.ndarray]]:
         behind = compose(np.broadcast_to([-off_m, 0.0, 0.0], T_gt.shape), T_gt)
-        loc = SequentialLocalizer.__new__(SequentialLocalizer)
-        loc.cfg = loc.run_cfg = SmoothConfig(anchor_every_frames=0, dissent_relocalize_after=n)
-        loc.state = P.Progress({})
-        loc.smoother = "the online smoother"
+        loc = _judging_stub(SmoothConfig(anchor_every_frames=0, dissent_relocalize_after=n))
         restarted = []
         for k in range(40):
             r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
 COLUMNS = ("frame_id", "init_lateral_m", "lateral_m", "longitudinal_m", "yaw_deg")
 
 
@@ -25,12 +22,7 @@ def _write(folder: Path, lat: np.ndarray, lon: np.ndarray, names: list[str]) -> 
     return folder
 
 
-def _run(*args: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "compare_checkpoints.py"),
-                           *map(str, args)], capture_output=True, text=True)  # fmt: skip
-
-
-def test_paired_difference_and_lost_share(tmp_path: Path) -> None:
+def test_paired_difference_and_lost_share(tmp_path: Path, run_script) -> None:
     rng = np.random.default_rng(1)
     n = 200
     names = [f"d/f{k:04d}.png" for k in range(n)]
@@ -39,7 +31,7 @@ def test_paired_difference_and_lost_share(tmp_path: Path) -> None:
     lon_b[:20] = 50.0  # B loses 10 % of the frames; lateral 0.5 m worse everywhere
     a = _write(tmp_path / "a", lat, lon, names)
     b = _write(tmp_path / "b", lat + 0.5, lon_b, names)
-    res = _run(a, b)
+    res = run_script("compare_checkpoints.py", a, b)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert out["n_frames"] == n and out["A"]["lost_pct"] == 0 and out["B"]["lost_pct"] == 10
@@ -51,11 +43,11 @@ def test_paired_difference_and_lost_share(tmp_path: Path) -> None:
     assert d["yaw_deg"]["B_minus_A"] == 0
 
 
-def test_other_frames_are_refused(tmp_path: Path) -> None:
+def test_other_frames_are_refused(tmp_path: Path, run_script) -> None:
     a = _write(tmp_path / "a", np.zeros(3), np.zeros(3), ["x", "y", "z"])
     b = _write(tmp_path / "b", np.zeros(3), np.zeros(3), ["x", "y", "w"])
-    res = _run(a, b)
+    res = run_script("compare_checkpoints.py", a, b)
     assert res.returncode != 0 and "not the same frames and priors" in res.stderr
     assert "Traceback" not in res.stderr
-    res = _run(a)
+    res = run_script("compare_checkpoints.py", a)
     assert res.returncode != 0 and "odd number" in res.stderr

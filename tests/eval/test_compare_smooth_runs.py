@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from sibcl_fg.eval.frames_csv import FRAMES_COLUMNS
 from sibcl_fg.io import write_csv
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _run_dir(folder: Path, offline_m: np.ndarray, online_m: np.ndarray) -> Path:
@@ -27,12 +23,7 @@ def _run_dir(folder: Path, offline_m: np.ndarray, online_m: np.ndarray) -> Path:
     return folder
 
 
-def _compare(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "compare_smooth_runs.py"),
-                           *args], capture_output=True, text=True)  # fmt: skip
-
-
-def test_a_lost_stretch_online_shows_in_the_p95_and_the_share_over_1m(tmp_path: Path) -> None:
+def test_a_lost_online_stretch_shows_in_p95_and_share_over_1m(tmp_path: Path, run_script) -> None:
     rng = np.random.default_rng(0)
     n = 300
     off = rng.uniform(0.1, 0.3, n)
@@ -40,7 +31,7 @@ def test_a_lost_stretch_online_shows_in_the_p95_and_the_share_over_1m(tmp_path: 
     on_a[60:120] = 12.0  # A's online pass is lost for 60 frames, B's is not
     a = _run_dir(tmp_path / "a", off, on_a)
     b = _run_dir(tmp_path / "b", off, off + 0.05)
-    res = _compare("--a", str(a), "--b", str(b), "--n-boot", "300")
+    res = run_script("compare_smooth_runs.py", "--a", str(a), "--b", str(b), "--n-boot", "300")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert out["online"]["n_frames"] == 300
@@ -54,10 +45,10 @@ def test_a_lost_stretch_online_shows_in_the_p95_and_the_share_over_1m(tmp_path: 
     assert out["offline"]["median_m"]["ci95"] == [0.0, 0.0]
 
 
-def test_runs_that_do_not_pair_up_are_refused(tmp_path: Path) -> None:
+def test_runs_that_do_not_pair_up_are_refused(tmp_path: Path, run_script) -> None:
     a = _run_dir(tmp_path / "a", np.zeros(40), np.zeros(40))
     b = _run_dir(tmp_path / "b", np.zeros(30), np.zeros(30))
-    res = _compare("--a", str(a), "--b", str(b))
+    res = run_script("compare_smooth_runs.py", "--a", str(a), "--b", str(b))
     assert res.returncode != 0 and "not the same drive" in res.stderr
-    res = _compare("--a", str(a), str(a), "--b", str(b))
+    res = run_script("compare_smooth_runs.py", "--a", str(a), str(a), "--b", str(b))
     assert res.returncode != 0 and "must pair up" in res.stderr

@@ -5,15 +5,11 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from sibcl_fg.eval.per_frame import CSV_COLUMNS
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def _write(folder: Path, rng: np.random.Generator, n: int, columns=CSV_COLUMNS) -> Path:
@@ -34,16 +30,11 @@ def _write(folder: Path, rng: np.random.Generator, n: int, columns=CSV_COLUMNS) 
     return folder
 
 
-def _run(*args: str | Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(REPO / "scripts" / "fit_fix_cov.py"),
-                           *map(str, args)], capture_output=True, text=True)  # fmt: skip
-
-
-def test_fit_on_validation_runs_and_report_on_others(tmp_path: Path) -> None:
+def test_fit_on_validation_runs_and_report_on_others(tmp_path: Path, run_script) -> None:
     rng = np.random.default_rng(3)
     val = _write(tmp_path / "val", rng, 800)
     held = _write(tmp_path / "held", rng, 400)
-    res = _run(val, "--report", held, "--out", tmp_path / "fit.json")
+    res = run_script("fit_fix_cov.py", val, "--report", held, "--out", tmp_path / "fit.json")
     assert res.returncode == 0, res.stderr
     out = json.loads((tmp_path / "fit.json").read_text())
     assert abs(out["cov_coef"][1] + 1.0) < 0.15  # the drawn dependence on the mass
@@ -55,10 +46,10 @@ def test_fit_on_validation_runs_and_report_on_others(tmp_path: Path) -> None:
     assert abs(runs[str(held)]["fitted"]["nees_median"] - 2.37) < 0.6
 
 
-def test_a_run_without_the_search_columns_is_refused(tmp_path: Path) -> None:
+def test_a_run_without_the_search_columns_is_refused(tmp_path: Path, run_script) -> None:
     cols = tuple(c for c in CSV_COLUMNS if c not in ("peak_mass", "cost_mean"))
     run = _write(tmp_path / "lm", np.random.default_rng(0), 20, cols)
-    res = _run(run)
+    res = run_script("fit_fix_cov.py", run)
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert "peak_mass" in res.stderr and "search-mode runs" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
