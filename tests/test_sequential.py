@@ -593,7 +593,7 @@ def test_a_restarted_online_pass_leaves_out_the_fix_searched_around_the_refuted_
             np.diag([0.1, 0.1, 1e-4]),
             False,
         )
-        r.relocalized = relocalized
+        r.restarted_by = "anchors" if relocalized else ""
         return r
 
     for relocalized in (True, False):

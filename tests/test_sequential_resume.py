@@ -177,3 +177,21 @@ def test_a_run_without_resume_starts_over(
     _killed_run(monkeypatch, 3, _cfg(synth_root, "odometry"), out)
     s = smooth(_cfg(synth_root, "odometry", "checkpoint_every_frames=0"), out)
     assert s["n_frames"] == 5 and _complete(out)
+
+
+def test_records_round_trip_and_older_progress_keeps_its_restarts() -> None:
+    """Records packed for the progress file unpack to the same restarts; a progress file from
+    before ``restarted_by`` (a ``relocalized`` flag only, anchors its one cause then) unpacks
+    with its anchor restarts."""
+    from sibcl_fg.sequential import progress as P
+    from sibcl_fg.sequential.records import FrameRecord
+
+    recs = [FrameRecord(k, str(k), 0.1 * k, np.zeros(3), np.zeros(2), 0.0) for k in range(3)]
+    recs[1].restarted_by, recs[2].restarted_by = "anchors", "fixes"
+    z = P._pack_records(recs)
+    assert [r.restarted_by for r in P._unpack_records(z)] == ["", "anchors", "fixes"]
+    old = {k: v for k, v in z.items() if k != "record.restarted_by"}
+    old["record.relocalized"] = np.array([False, True, False])
+    back = P._unpack_records(old)
+    assert [r.restarted_by for r in back] == ["", "anchors", ""]
+    assert [r.relocalized for r in back] == [False, True, False]

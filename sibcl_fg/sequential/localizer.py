@@ -539,8 +539,7 @@ class SequentialLocalizer:
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
                         "restarting it at them", rec.name, int(support.sum()),
                         float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
-            rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
-            rec.restarted_by = "anchors"
+            rec.prior, rec.prior_cov, rec.restarted_by = pose, cov, "anchors"
             self.smoother = None
 
     def _first_fix_m2(self, rec: FrameRecord) -> float:
@@ -583,14 +582,13 @@ class SequentialLocalizer:
         # repeated modes of a periodic road (~10 m apart)
         C_fix = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix)
         pose, cov = restart_pose(ests, fixes, support, C_fix)
-        if np.hypot(*(pose - rec.prior)[:2]) < cfg.anchor_agree_m:
+        off_m = float(np.hypot(*(pose - rec.prior)[:2]))
+        if off_m < cfg.anchor_agree_m:
             return  # metre-level disagreement is the robust kernels' (a restart drops history)
         log.warning("frame %s: the first fixes of %d of the latest %d frames refute the online "
                     "estimate (%.1f m off): restarting it at them", rec.name,
-                    int(support.sum()), len(recent),
-                    float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
-        rec.prior, rec.prior_cov, rec.relocalized = pose, cov, True
-        rec.restarted_by = "fixes"
+                    int(support.sum()), len(recent), off_m)  # fmt: skip
+        rec.prior, rec.prior_cov, rec.restarted_by = pose, cov, "fixes"
         self.smoother = None
 
     def _dissent_contradicts(self, pose: np.ndarray, rec: FrameRecord) -> bool:

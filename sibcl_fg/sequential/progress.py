@@ -90,6 +90,8 @@ def _unpack_records(z: Any) -> list[FrameRecord]:
                 kw[f.name] = kw[f.name][np.isfinite(kw[f.name]).reshape(len(value), -1).all(-1)]
         if not z["prior_cov_given"][k]:
             kw["prior_cov"] = None
+        if "record.restarted_by" not in z and "record.relocalized" in z:  # older progress
+            kw["restarted_by"] = "anchors" if z["record.relocalized"][k] else ""
         records.append(FrameRecord(**kw))
     return records
 

@@ -67,9 +67,9 @@ class FrameRecord:
     anchor: np.ndarray = field(default_factory=_nan3)
     anchor_cov: np.ndarray = field(default_factory=_nan33)
     anchor_m2: float = float("nan")  # its Mahalanobis^2 to the online prediction
-    relocalized: bool = False  # the online smoother restarted at this frame
-    # what restarted it: "anchors" (its refuting anchors) or "fixes" (the loop's own
-    # dissenting first fixes, SmoothConfig.dissent_relocalize_after); "" when not restarted
+    # what restarted the online smoother at this frame: "anchors" (its refuting anchors) or
+    # "fixes" (the loop's own dissenting first fixes, SmoothConfig.dissent_relocalize_after);
+    # "" when nothing did (:attr:`relocalized`)
     restarted_by: str = ""
     # the causal batch's pose and world covariance of the frame before, which the online
     # smoother restarted from before this frame's prediction (SmoothConfig.
@@ -81,6 +81,11 @@ class FrameRecord:
     def rebatched(self) -> bool:
         """True when the online smoother restarted from the causal batch at this frame."""
         return bool(np.all(np.isfinite(self.restart_pose)))
+
+    @property
+    def relocalized(self) -> bool:
+        """True when the online smoother restarted at this frame (anchors or first fixes)."""
+        return bool(self.restarted_by)
 
     @property
     def has_fix(self) -> bool:
