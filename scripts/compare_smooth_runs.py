@@ -46,10 +46,11 @@ def main() -> None:
         raise SystemExit(f"--a has {len(args.a)} runs, --b {len(args.b)}: they must pair up")
     rng = np.random.default_rng(args.seed)
     result: dict = {"runs_a": [str(p) for p in args.a], "runs_b": [str(p) for p in args.b]}
+    pairs = [(pa, pb, errors(pa), errors(pb)) for pa, pb in zip(args.a, args.b, strict=True)]
     for name in ("offline", "online"):
         a_blocks, b_blocks = [], []
-        for pa, pb in zip(args.a, args.b, strict=True):
-            ea, eb = errors(pa)[name], errors(pb)[name]
+        for pa, pb, err_a, err_b in pairs:
+            ea, eb = err_a[name], err_b[name]
             if len(ea) != len(eb):
                 raise SystemExit(f"{pa} has {len(ea)} frames, {pb} {len(eb)}: not the same drive")
             n = len(ea) // args.block * args.block
@@ -68,7 +69,7 @@ def main() -> None:
                 "b": float(sb[j]),
                 "b_minus_a": float(sb[j] - sa[j]),
                 "ci95": [float(lo[j]), float(hi[j])],
-            }  # fmt: skip
+            }
             for j, key in enumerate(("median_m", "p95_m", "share_over_1m"))
         }
         result[name]["n_frames"] = int(A.size)
