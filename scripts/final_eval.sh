@@ -2,8 +2,10 @@
 # Evaluate a model end to end (single-frame Table I on the validation and the nine held-out
 # towns in both modes, with crop jitter and from the true pose; the fix calibration on the
 # validation towns; then the sequential runs). Used for the README numbers; writes outputs/.
-#   scripts/final_eval.sh CHECKPOINT [table1|single]   (table1: stop after the Table I runs;
-#                                                       single: after the single-frame part)
+#   scripts/final_eval.sh CHECKPOINT [val|table1|single]   (val: the validation towns' runs
+#                           only, e.g. two checkpoints' $EV/search/<town> for
+#                           scripts/compare_checkpoints.py; table1: stop after the Table I runs;
+#                           single: after the single-frame part)
 #   MODES="search lm" (default both; "search" alone: the default mode only)
 #   EV=outputs/eval_final (where the single-frame runs go), EVAL_OVERRIDES="key=value ..."
 #   (added to every evaluate, e.g. model.norm_stats=batch)
@@ -31,12 +33,15 @@ ev() {  # ev OUT TOWN [overrides / options ...]
     > "$out.log" 2>&1
 }
 mkdir -p $EV
+[ "${2:-}" = val ] && TEST=""
 for mode in ${MODES:-search lm}; do
   for t in $VAL $TEST; do step "evaluate $mode $t"; ev $EV/$mode/$t $t model.mode=$mode; done
+  [ "${2:-}" = val ] && continue
   runs=""; for t in $VAL $TEST; do runs="$runs $t=$EV/$mode/$t"; done
   $BIN/python scripts/table1.py $runs --group-by-style --calibrate-on "${VAL// /,}" \
     --out $EV/table1_$mode.json > $EV/table1_$mode.md
 done
+[ "${2:-}" = val ] && { step "validation runs done"; exit 0; }
 [ "${2:-}" = table1 ] && { step "Table I runs done"; exit 0; }
 for t in $TEST; do step "jitter $t"; ev $EV/jitter10/$t $t sample.crop_jitter_m=10; done
 for t in $TEST; do
