@@ -20,12 +20,19 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.errors import DataError
 from sibcl_fg.eval.frames_csv import read_frames_csv
 
 
 def errors(run: Path) -> dict[str, np.ndarray]:
     """Per-frame position error (m) of the estimate and of the online pass of one run."""
-    cols = read_frames_csv(run / "frames.csv")
+    path = run / "frames.csv"
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such file (expected a run folder of sibcl-fg smooth)")
+    try:
+        cols = read_frames_csv(path)
+    except DataError as err:
+        raise SystemExit(str(err)) from None
     return {name: np.hypot(cols[prefix + "lateral_m"], cols[prefix + "longitudinal_m"])
             for name, prefix in (("offline", "err_"), ("online", "online_err_"))}  # fmt: skip
 

@@ -52,3 +52,15 @@ def test_runs_that_do_not_pair_up_are_refused(tmp_path: Path, run_script) -> Non
     assert res.returncode != 0 and "not the same drive" in res.stderr
     res = run_script("compare_smooth_runs.py", "--a", str(a), str(a), "--b", str(b))
     assert res.returncode != 0 and "must pair up" in res.stderr
+
+
+def test_a_folder_without_a_readable_frames_csv_is_named(tmp_path: Path, run_script) -> None:
+    a = _run_dir(tmp_path / "a", np.zeros(30), np.zeros(30))
+    res = run_script("compare_smooth_runs.py", "--a", a, "--b", tmp_path / "missing")
+    assert res.returncode != 0 and "missing/frames.csv: no such file" in res.stderr
+    assert "Traceback" not in res.stderr
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "frames.csv").write_text("frame,index\n0,0\n")
+    res = run_script("compare_smooth_runs.py", "--a", a, "--b", tmp_path / "bad")
+    assert res.returncode != 0 and "bad/frames.csv" in res.stderr
+    assert "Traceback" not in res.stderr
