@@ -469,7 +469,9 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
             # at the refuting anchors pooled: each 0.22 m off the truth the same way
             assert np.hypot(*(r.prior - T_gt[k])[:2]) < 0.3
             assert np.all(np.linalg.eigvalsh(r.prior_cov - np.diag([0.3, 0.3, 1e-4])) > -1e-9)
-            assert np.linalg.eigvalsh(r.prior_cov[:2, :2]).min() >= 9.0 - 1e-9  # agree_m 3
+            # the anchors agree exactly, so the floor (anchor_restart_sigma_m 1.5 m) decides,
+            # not their 3 m agreement radius
+            assert np.linalg.eigvalsh(r.prior_cov[:2, :2]).min() == pytest.approx(1.5**2)
             assert loc.smoother is None
             loc.smoother = "restarted"
         loc.state.records.append(r)

@@ -98,10 +98,15 @@ class SmoothConfig:
     # over fusion.fix.gate_chi2) and agree with each other (one rigid correction within
     # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
     # estimate, restart the online smoother at them, pooled, with position sigmas of at
-    # least anchor_agree_m (N; 0: never)
+    # least anchor_restart_sigma_m (N; 0: never)
     anchor_relocalize_after: int = 3
     anchor_agree_m: float = 3.0  # m
     anchor_agree_deg: float = 5.0  # deg
+    # the floor of a restart's position sigmas (anchors of nearby frames may share one error,
+    # so their agreement is no proof of precision); the next search spans +-3 sigma and its
+    # gate follows, so 3 sigma stays under half the ~10 m period of a repetitive road's
+    # modes (3 m let the first fix after a restart take the next block's mode: rural 214)
+    anchor_restart_sigma_m: float = 1.5  # m
     # online: no restart at refuting anchors that the loop's own dissent contradicts: when at
     # least anchor_relocalize_after of the latest 2 anchor_every_frames frames had a first fix
     # (the search's strongest mode) outside the gate of its prediction, whether the loop then
@@ -150,6 +155,7 @@ class SmoothConfig:
         check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
         check_range("dissent_relocalize_after", self.dissent_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
+        check_range("anchor_restart_sigma_m", self.anchor_restart_sigma_m, ge=0, le=1000)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
         check_range("rebatch_every_frames", self.rebatch_every_frames, ge=0, le=100_000)
         check_range("rebatch_window_frames", self.rebatch_window_frames, ge=2, le=100_000)

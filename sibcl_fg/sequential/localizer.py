@@ -533,7 +533,8 @@ class SequentialLocalizer:
         support = refuting_anchors(ests, anchors, np.array([r.anchor_m2 > gate for r in recent]),
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
-            pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_agree_m)
+            pose, cov = restart_pose(ests, anchors, support, C_anchor,
+                                     cfg.anchor_restart_sigma_m)
             if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
                 return
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
@@ -577,7 +578,7 @@ class SequentialLocalizer:
                                    cfg.anchor_agree_deg, n)  # fmt: skip
         if support is None:
             return
-        # no sigma floor (anchors get anchor_agree_m): these fixes come from many frames
+        # no sigma floor (anchors get anchor_restart_sigma_m): these fixes come from many frames
         # along the road, and a restart as vague as 3 m would widen the next search onto the
         # repeated modes of a periodic road (~10 m apart)
         C_fix = fix_covariance(rec.fix_cov, self.run_cfg.fusion.fix)
