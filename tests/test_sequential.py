@@ -493,7 +493,8 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
     4 m west of it, keeps gating (or passing over for an alternative) first fixes at the
     truth: those dissenting fixes speak against the anchors, so the loop is not restarted
     there; when the dissent points where the anchors do, the loop restarts; without the
-    check it restarts at the anchors."""
+    check it restarts at the anchors. First fixes that all agree with the loop veto the
+    anchors (``anchor_consensus_veto``)."""
     import math
 
     from sibcl_fg.fusion.se2 import compose
@@ -508,9 +509,10 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
 
     behind, anchors = moved(-4.0), moved(11.0)
 
-    def run(dissent_at: np.ndarray, check: bool = True) -> list[int]:
+    def run(dissent_at: np.ndarray, check: bool = True, veto: float = 0.8) -> list[int]:
         loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
-                                          anchor_dissent_check=check))  # fmt: skip
+                                          anchor_dissent_check=check,
+                                          anchor_consensus_veto=veto))  # fmt: skip
         restarted = []
         for k in range(40):
             r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
@@ -533,6 +535,11 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
     assert run(anchors) == [30]  # the dissent agrees with the anchors
     assert run(T_gt, check=False) == [30]
     assert math.isclose(SmoothConfig().anchor_relocalize_after, 3)
+    # every first fix agrees with the loop (no dissent): the loop outweighs the three anchors
+    # (anchor_consensus_veto), unless the veto is off
+    assert run(behind) == []
+    assert run(behind, veto=0.0) == [30]
+    assert run(behind, veto=1.0) == []
 
 
 def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:

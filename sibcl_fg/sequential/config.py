@@ -114,6 +114,13 @@ class SmoothConfig:
     # better (Cauchy cost) than the online estimates did (anchors that agree on a wrong
     # place along a repetitive road, while the loop's strongest modes point elsewhere)
     anchor_dissent_check: bool = True
+    # online: no restart at refuting anchors either when at least this share of the first
+    # fixes of the latest 2 anchor_every_frames frames (at least anchor_every_frames of them)
+    # agree with their predictions (Mahalanobis^2 within fusion.fix.gate_chi2): a loop
+    # whose strongest modes agree with it frame after frame outweighs three anchors that agree
+    # on a repetitive road's neighbouring mode (validation downtown 212, frame 270) (share;
+    # 0: off)
+    anchor_consensus_veto: float = 0.8
     # online: among the latest 2 N frames since the last restart, N whose first fix (the
     # search's strongest mode) disagrees with the prediction (Mahalanobis^2 over
     # fusion.fix.gate_chi2) and agree with each other (one rigid correction within
@@ -156,6 +163,7 @@ class SmoothConfig:
         check_range("dissent_relocalize_after", self.dissent_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
         check_range("anchor_restart_sigma_m", self.anchor_restart_sigma_m, ge=0, le=1000)
+        check_range("anchor_consensus_veto", self.anchor_consensus_veto, ge=0, le=1)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
         check_range("rebatch_every_frames", self.rebatch_every_frames, ge=0, le=100_000)
         check_range("rebatch_window_frames", self.rebatch_window_frames, ge=2, le=100_000)

@@ -537,6 +537,8 @@ class SequentialLocalizer:
                                      cfg.anchor_restart_sigma_m)
             if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
                 return
+            if self._loop_consensus(rec):
+                return
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
                         "restarting it at them", rec.name, int(support.sum()),
                         float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
@@ -591,6 +593,28 @@ class SequentialLocalizer:
                     int(support.sum()), len(recent), off_m)  # fmt: skip
         rec.prior, rec.prior_cov, rec.restarted_by = pose, cov, "fixes"
         self.smoother = None
+
+    def _loop_consensus(self, rec: FrameRecord) -> bool:
+        """True when at least ``anchor_consensus_veto`` of the first fixes of the latest 2
+        ``anchor_every_frames`` frames (at least ``anchor_every_frames`` of them, ``rec`` the
+        newest) agree with their predictions (within the gate): then the loop, not the
+        anchors that refute it, is believed (0: never)."""
+        cfg = self.cfg
+        share, every = cfg.anchor_consensus_veto, max(cfg.anchor_every_frames, 1)
+        if share <= 0:
+            return False
+        window = [*self.state.records[-(2 * every - 1) :], rec]
+        m2 = np.array([self._first_fix_m2(r) for r in window])
+        m2 = m2[np.isfinite(m2)]
+        if len(m2) < every:
+            return False
+        agree = float(np.mean(m2 <= self.run_cfg.fusion.fix.gate_chi2))
+        if agree < share:
+            return False
+        log.info("frame %s: anchors refute the online estimate, but %.0f %% of the loop's "
+                 "latest %d first fixes agree with it: no restart", rec.name, 100 * agree,
+                 len(m2))  # fmt: skip
+        return True
 
     def _dissent_contradicts(self, pose: np.ndarray, rec: FrameRecord) -> bool:
         """True when the loop's recent dissent speaks against restarting at ``pose`` (the
