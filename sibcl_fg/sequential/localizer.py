@@ -533,8 +533,7 @@ class SequentialLocalizer:
         support = refuting_anchors(ests, anchors, np.array([r.anchor_m2 > gate for r in recent]),
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
-            pose, cov = restart_pose(ests, anchors, support, C_anchor,
-                                     cfg.anchor_restart_sigma_m)
+            pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_restart_sigma_m)
             if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
                 return
             if self._loop_consensus(rec):
