@@ -509,11 +509,12 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
 
     behind, anchors = moved(-4.0), moved(11.0)
 
-    def run(dissent_at: np.ndarray, check: bool = True, veto: float = 0.8) -> list[int]:
+    def run(dissent_at: np.ndarray, check: bool = True, veto: float = 0.8) -> list[Any]:
+        """The frames restarted at, and (frame, why) of those whose restart was refused."""
         loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
                                           anchor_dissent_check=check,
                                           anchor_consensus_veto=veto))  # fmt: skip
-        restarted = []
+        restarted: list[Any] = []
         for k in range(40):
             r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
             r.prior, r.prior_cov = behind[k].copy(), np.diag([0.04, 0.04, 1e-4])
@@ -524,6 +525,8 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
                 assert r.restarted_by == "anchors"
                 restarted.append(k)
                 loc.smoother = "restarted"
+            if r.restart_refused:
+                restarted.append((k, r.restart_refused))
             r.est, r.est_cov = behind[k].copy(), r.prior_cov.copy()
             r.fix, r.fix_cov, r.fix_failed = dissent_at[k].copy(), np.diag([0.1, 0.1, 1e-4]), False
             # the loop gates every third first fix and uses an alternative near itself instead
@@ -531,15 +534,15 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
             loc.state.records.append(r)
         return restarted
 
-    assert run(T_gt) == []  # the dissent sits at the truth, not at the anchors
+    assert run(T_gt) == [(30, "dissent")]  # the dissent sits at the truth, not at the anchors
     assert run(anchors) == [30]  # the dissent agrees with the anchors
     assert run(T_gt, check=False) == [30]
     assert math.isclose(SmoothConfig().anchor_relocalize_after, 3)
     # every first fix agrees with the loop (no dissent): the loop outweighs the three anchors
     # (anchor_consensus_veto), unless the veto is off
-    assert run(behind) == []
+    assert run(behind) == [(30, "consensus")]
     assert run(behind, veto=0.0) == [30]
-    assert run(behind, veto=1.0) == []
+    assert run(behind, veto=1.0) == [(30, "consensus")]
 
 
 def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:

@@ -535,8 +535,10 @@ class SequentialLocalizer:
         if support is not None:
             pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_restart_sigma_m)
             if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
+                rec.restart_refused = "dissent"
                 return
             if self._loop_consensus(rec):
+                rec.restart_refused = "consensus"
                 return
             log.warning("frame %s: %d anchors refute the online estimate (%.1f m off): "
                         "restarting it at them", rec.name, int(support.sum()),

@@ -71,6 +71,10 @@ class FrameRecord:
     # "fixes" (the loop's own dissenting first fixes, SmoothConfig.dissent_relocalize_after);
     # "" when nothing did (:attr:`relocalized`)
     restarted_by: str = ""
+    # why refuting anchors did not restart it at this frame: "dissent" (the loop's dissenting
+    # first fixes contradict them, SmoothConfig.anchor_dissent_check) or "consensus" (its
+    # first fixes agree with it, SmoothConfig.anchor_consensus_veto); "" otherwise
+    restart_refused: str = ""
     # the causal batch's pose and world covariance of the frame before, which the online
     # smoother restarted from before this frame's prediction (SmoothConfig.
     # rebatch_every_frames); NaN: no restart

@@ -115,6 +115,11 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
             "anchors": [x.name for x in records if x.restarted_by == "anchors"],
             "dissent_relocalize_after": cfg.dissent_relocalize_after,
             "fixes": [x.name for x in records if x.restarted_by == "fixes"],
+            # frames whose refuting anchors were overruled by the loop's own first fixes
+            "anchors_refused": {
+                why: [x.name for x in records if x.restart_refused == why]
+                for why in ("dissent", "consensus")
+            },
         }
     if r.sat_cache is not None:
         summary["sat_cache"] = dict(r.sat_cache)
