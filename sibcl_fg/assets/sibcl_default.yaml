@@ -41,6 +41,10 @@ model:
   - 0.0
   - 1.0
   - 0.0
+  cov_coef:
+  - 0.0
+  - 0.0
+  - 0.0
   pab: true
   pab_alpha: 10.0
   beta_low: 10.0
@@ -82,6 +86,9 @@ data:
   val_sample:
     n_points: 5000
     sat_size_px: 512
+    image_size:
+    - 624
+    - 192
 optim:
   lr: 1.0e-05
   betas:
@@ -100,6 +107,7 @@ log_every: 10
 val_every: 200
 val_max_frames: 120
 val_batch_size: 1
+val_solver_iterations: 20
 best_metric: position_median_m
 checkpoint_every: 25
 device: auto
