@@ -440,6 +440,7 @@ def _judging_stub(cfg: Any) -> Any:
     loc.cfg = loc.run_cfg = cfg
     loc.state = P.Progress({})
     loc.smoother = "the online smoother"
+    loc._probe = None
     return loc
 
 
@@ -456,7 +457,7 @@ def test_anchors_in_a_row_that_refute_the_online_estimate_restart_it() -> None:
 
     T_gt = curvy_path(60, 0.1, speed_mps=8.0, seed=5)
     wrong = compose(np.broadcast_to([7.0, 0.0, math.radians(15.0)], T_gt.shape), T_gt)
-    loc = _judging_stub(SmoothConfig(anchor_every_frames=10))
+    loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_probe_frames=0))
     restarted = []
     for k in range(60):
         r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
@@ -513,7 +514,8 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
         """The frames restarted at, and (frame, why) of those whose restart was refused."""
         loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0,
                                           anchor_dissent_check=check,
-                                          anchor_consensus_veto=veto))  # fmt: skip
+                                          anchor_consensus_veto=veto,
+                                          anchor_probe_frames=0))  # fmt: skip
         restarted: list[Any] = []
         for k in range(40):
             r = FrameRecord(k, str(k), 0.1 * k, T_gt[k], np.zeros(2), 0.0)
@@ -543,6 +545,108 @@ def test_anchors_that_the_loops_own_dissent_contradicts_do_not_restart_it() -> N
     assert run(behind) == [(30, "consensus")]
     assert run(behind, veto=0.0) == [30]
     assert run(behind, veto=1.0) == [(30, "consensus")]
+
+
+class _ScoringFixer:
+    """A fixer stub for probes: the fix is the prior nudged 0.1 m east, its search logit 30
+    less ``slope`` per metre from the place that truly scores best (``best``, (N, 3))."""
+
+    def __init__(self, best: np.ndarray, slope: float) -> None:
+        self.best, self.slope, self.calls = best, slope, 0
+
+    def score(self, k: int, pose: np.ndarray) -> float:
+        return 30.0 - self.slope * float(np.hypot(*(pose - self.best[k])[:2]))
+
+    def refine(self, fr: Any, rec: Any, key: str, history: bool = True) -> None:
+        assert not history  # a probe is a second fix of its frame
+        self.calls += 1
+        rec.fix, rec.fix_cov = rec.prior + [0.1, 0.0, 0.0], np.diag([0.1, 0.1, 1e-4])
+        rec.fix_failed, rec.status = False, "fix"
+        rec.fix_peak_logit = self.score(rec.index, rec.prior)
+
+
+def _probe_run(loop: np.ndarray, anchors: np.ndarray, best: np.ndarray, slope: float,
+               stop: int | None = None, **cfg: Any) -> tuple[Any, list[Any]]:  # fmt: skip
+    """The stub localizer run over ``loop`` (the online estimates) with anchors every 10
+    frames at ``anchors`` and probes scored by :class:`_ScoringFixer`: (localizer, the
+    frames restarted at and (frame, why) of those refused)."""
+    from types import SimpleNamespace
+
+    from sibcl_fg.fusion.se2 import between
+    from sibcl_fg.sequential.config import SmoothConfig
+    from sibcl_fg.sequential.records import FrameRecord
+
+    loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0, **cfg))
+    fixer = _ScoringFixer(best, slope)
+    loc.m = SimpleNamespace(fixer=fixer)
+    events: list[Any] = []
+    for k in range(len(loop) if stop is None else stop):
+        r = FrameRecord(k, str(k), 0.1 * k, best[k], np.zeros(2), 0.0)
+        r.prior, r.prior_cov = loop[k].copy(), np.diag([0.04, 0.04, 1e-4])
+        r.fix, r.fix_cov, r.fix_failed = loop[k].copy(), np.diag([0.1, 0.1, 1e-4]), False
+        r.fix_peak_logit, r.status = fixer.score(k, loop[k]), "used"
+        if k % 10 == 0 and k > 0:
+            r.anchor, r.anchor_cov = anchors[k].copy(), np.diag([0.1, 0.1, 1e-4])
+        if k > 0:
+            loc.state.deltas.append(between(loop[k - 1], loop[k]))
+        loc._probe_fix(None, r, str(k))
+        loc._judge_probe(r)
+        if not r.relocalized:
+            loc._judge_anchor(r)
+        if r.relocalized:
+            events.append(k)
+            loc.smoother = "restarted"
+        if r.restart_refused:
+            events.append((k, r.restart_refused))
+        r.est, r.est_cov = loop[k].copy(), r.prior_cov.copy()
+        loc.state.records.append(r)
+    return loc, events
+
+
+def test_refuting_anchors_restart_the_loop_only_where_a_probe_outscores_it() -> None:
+    """Anchors at 10, 20, 30 agree on a place 9 m from the loop: the next six frames each get
+    a probe fix around it (moved by the odometry), searched in the loop's window, and the
+    loop restarts at frame 36 at the probe's fix only when the probes outscore the loop's own
+    fixes (search logits) by the margin; else the anchors are refused ("probe") and the
+    count starts afresh. A probe under way is rebuilt from the records (a resumed run)."""
+    import math
+
+    from sibcl_fg.fusion.se2 import compose
+    from sibcl_fg.fusion.simulate import curvy_path
+    from sibcl_fg.sequential.localizer import probe_of
+
+    T_gt = curvy_path(70, 0.1, speed_mps=8.0, seed=5)
+
+    def moved(east_m: float) -> np.ndarray:
+        return compose(np.broadcast_to([east_m, 0.0, 0.0], T_gt.shape), T_gt)
+
+    wrong = moved(-9.0)
+    # the loop is wrong, the anchors and the probes' place right: restart at 36 near the truth
+    loc, events = _probe_run(wrong, T_gt, T_gt, slope=0.5, stop=40)
+    assert events == [36] and loc.m.fixer.calls == 6
+    r36 = loc.state.records[36]
+    assert r36.restarted_by == "anchors" and r36.probe_step == 6
+    assert np.hypot(*(r36.prior - T_gt[36])[:2]) < 0.15  # the probe's fix, 0.1 m east
+    assert np.linalg.eigvalsh(r36.prior_cov[:2, :2]).min() == pytest.approx(1.5**2)
+    assert [r.probe_step for r in loc.state.records[29:38]] == [-1, 0, 1, 2, 3, 4, 5, 6, -1]
+    # the anchors are on a neighbouring mode, the loop right: refused at 36, and the next three
+    # refuting anchors (40, 50, 60) start the next probe, refused at 66
+    loc, events = _probe_run(T_gt, moved(9.0), T_gt, slope=0.5)
+    assert events == [(36, "probe"), (66, "probe")]
+    # probes that win by less than the margin (0.3 logits a frame) restart nothing
+    assert _probe_run(wrong, T_gt, T_gt, slope=0.3 / 9.0)[1] == [(36, "probe"), (66, "probe")]
+    assert _probe_run(wrong, T_gt, T_gt, slope=0.3 / 9.0, anchor_probe_margin=0.2)[1][0] == 36
+    # without probes the anchors restart at once (the first fixes here agree with nothing)
+    assert _probe_run(wrong, T_gt, T_gt, slope=0.5, anchor_probe_frames=0,
+                      anchor_consensus_veto=0.0)[1][0] == 30  # fmt: skip
+    # mid-probe (frame 33 done): the records give back the probe's pose and scores
+    loc, _ = _probe_run(wrong, T_gt, T_gt, slope=0.5, stop=34)
+    again = probe_of(loc.state.records)
+    assert again is not None and loc._probe is not None
+    np.testing.assert_allclose(again.pose, loc._probe.pose)
+    assert again.diffs == loc._probe.diffs and len(again.diffs) == 3
+    assert all(math.isclose(d, 0.5 * 9.0, abs_tol=0.2) for d in again.diffs)
+    assert probe_of(loc.state.records[:30]) is None
 
 
 def test_first_fixes_that_agree_against_the_loop_restart_it() -> None:

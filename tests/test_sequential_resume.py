@@ -122,7 +122,8 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(
     if extra:
         assert s_full["online_restarts"]["rebatch"][:2] == ["0000000003", "0000000004"]
     if mode == "offline":  # the refused anchor restarts are listed by reason
-        assert set(s_full["online_restarts"]["anchors_refused"]) == {"dissent", "consensus"}
+        refused = s_full["online_restarts"]["anchors_refused"]
+        assert set(refused) == {"dissent", "consensus", "probe"}
 
     out = tmp_path / "resumed"
     _killed_run(monkeypatch, 4, _cfg(synth_root, mode, *extra), out, model=model)

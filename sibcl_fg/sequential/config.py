@@ -121,6 +121,16 @@ class SmoothConfig:
     # on a repetitive road's neighbouring mode (validation downtown 212, frame 270) (share;
     # 0: off)
     anchor_consensus_veto: float = 0.8
+    # online: refuting anchors start a probe instead of restarting at once: each of the next N
+    # frames gets a second fix, searched around the anchors' pose (moved by the odometry) in
+    # a window as wide as the loop's own, and the online smoother restarts there only when
+    # those searches' strongest modes outscore the loop's own fixes of the same frames
+    # (search logits, :attr:`FrameRecord.fix_peak_logit`) by anchor_probe_margin on average
+    # and on most of the N frames; else the anchors are refused ("probe"). Both places
+    # scored on the same images, in place of the dissent and consensus checks, which apply
+    # only with 0 (restart at once) (frames; N extra fixes a probe)
+    anchor_probe_frames: int = 6
+    anchor_probe_margin: float = 1.0  # search logits
     # online: among the latest 2 N frames since the last restart, N whose first fix (the
     # search's strongest mode) disagrees with the prediction (Mahalanobis^2 over
     # fusion.fix.gate_chi2) and agree with each other (one rigid correction within
@@ -164,6 +174,8 @@ class SmoothConfig:
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)
         check_range("anchor_restart_sigma_m", self.anchor_restart_sigma_m, ge=0, le=1000)
         check_range("anchor_consensus_veto", self.anchor_consensus_veto, ge=0, le=1)
+        check_range("anchor_probe_frames", self.anchor_probe_frames, ge=0, le=1000)
+        check_range("anchor_probe_margin", self.anchor_probe_margin, ge=0, le=1000)
         check_range("anchor_agree_deg", self.anchor_agree_deg, gt=0, le=180)
         check_range("rebatch_every_frames", self.rebatch_every_frames, ge=0, le=100_000)
         check_range("rebatch_window_frames", self.rebatch_window_frames, ge=2, le=100_000)

@@ -231,6 +231,9 @@ class SatelliteFixer:
         cov = pred["covariance"][0].detach().cpu().double().numpy()
         rec.fix_failed = failed
         rec.fix_quality = float(pred["quality"][0]) if pred.get("quality") is not None else 1.0
+        search = pred.get("search")
+        if search is not None:
+            rec.fix_peak_logit = float(search.peak_logits[0, 0])
         if failed or not np.all(np.isfinite(pose_crop)):
             rec.status = "failed"
             return

@@ -74,6 +74,46 @@ NO_FIX_STATUSES = ("outage", "no_coverage", "failed")
 """Statuses that say why a frame has no fix; the fusion's decision does not replace them."""
 
 
+PROBE_DIFF_CLIP = 10.0
+"""Search logits: a probe frame's difference (probe minus loop) is clipped to +-this, so that
+one frame whose search failed on one side (counted as the clip) cannot outweigh the rest."""
+
+
+def probe_difference(rec: FrameRecord) -> float:
+    """The probe's search logit minus the loop's own at a probe frame, clipped to
+    +-:data:`PROBE_DIFF_CLIP` (a side without a fix loses; NaN: neither has one)."""
+    probe, loop = rec.probe_peak_logit, rec.fix_peak_logit
+    if not rec.has_fix or rec.fix_failed:
+        loop = math.nan
+    if not (math.isfinite(probe) or math.isfinite(loop)):
+        return math.nan
+    if not math.isfinite(probe):
+        return -PROBE_DIFF_CLIP
+    if not math.isfinite(loop):
+        return PROBE_DIFF_CLIP
+    return float(np.clip(probe - loop, -PROBE_DIFF_CLIP, PROBE_DIFF_CLIP))
+
+
+@dataclass
+class _Probe:
+    """A probe of refuting anchors (``SmoothConfig.anchor_probe_frames``): their pose at the
+    latest frame, the covariance a restart there gets, the per-frame logit differences."""
+
+    pose: np.ndarray
+    cov: np.ndarray
+    diffs: list[float] = field(default_factory=list)
+
+
+def probe_of(records: list[FrameRecord]) -> _Probe | None:
+    """The probe still under way after ``records`` (a resumed run's), or None."""
+    last = records[-1] if records else None
+    if last is None or last.probe_step < 0 or last.relocalized or last.restart_refused:
+        return None
+    steps = records[len(records) - last.probe_step :] if last.probe_step else []
+    return _Probe(last.probe.copy(), last.probe_cov.copy(),
+                  [probe_difference(r) for r in steps])  # fmt: skip
+
+
 def planar_truth(T_imu2enu: np.ndarray) -> np.ndarray:
     """(east, north, yaw) of an IMU pose (4, 4) (yaw = heading of the x axis)."""
     return np.array(
@@ -222,6 +262,7 @@ class SequentialLocalizer:
         self.odo = _Odometry()
         self.prior_cov0 = prior_box_covariance(self.cfg.sample.init)
         self.smoother: OnlineSmoother | None = None
+        self._probe: _Probe | None = None
         self._cache_before: dict[str, int] = {}  # satellite window counts before a resume
         if resume and self.progress_path.is_file():
             self._resume()
@@ -462,6 +503,7 @@ class SequentialLocalizer:
         if self.cfg.fix_outlier_fraction > 0 and rec.status == "fix":
             self.m.fixer.inject_outlier(rec, key)
         self._anchor(fr, rec, key)
+        self._probe_fix(fr, rec, key)
 
     def _anchor(self, fr: SequenceFrame, rec: FrameRecord, key: str) -> None:
         """Every ``anchor_every_frames`` frames of a fused mode, a second fix of the frame
@@ -483,6 +525,60 @@ class SequentialLocalizer:
         if probe.status == "fix" and probe.has_fix:
             rec.anchor, rec.anchor_cov = probe.fix.copy(), probe.fix_cov.copy()
 
+    def _probe_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str) -> None:
+        """While a probe is under way: its pose moved to this frame by the odometry step and a
+        fix searched around it in the window of the loop's own (``rec.prior_cov``); a frame
+        without a step ends the probe (its pose is lost)."""
+        probe, s = self._probe, self.state
+        if probe is None:
+            return
+        if rec.rebatched:  # the loop it was to be compared with is gone
+            self._probe = None
+            return
+        delta = s.deltas[-1] if s.deltas else None
+        if delta is None or not np.all(np.isfinite(delta)) or rec.prior_cov is None:
+            log.info("frame %s: the probe of refuting anchors ends (no odometry step)", rec.name)
+            self._probe = None
+            return
+        probe.pose = compose(probe.pose, np.asarray(delta, np.float64))
+        rec.probe_step, rec.probe, rec.probe_cov = len(probe.diffs) + 1, probe.pose.copy(), \
+            probe.cov.copy()  # fmt: skip
+        if rec.status != "outage" and self.m.fixer is not None:
+            p = FrameRecord(rec.index, rec.name, rec.timestamp, rec.gt, rec.roll_pitch,
+                            rec.height_m, prior=probe.pose.copy(),
+                            prior_cov=np.asarray(rec.prior_cov).copy())  # fmt: skip
+            self.m.fixer.refine(fr, p, key, history=False)
+            if p.status == "fix" and p.has_fix and not p.fix_failed:
+                rec.probe_fix, rec.probe_peak_logit = p.fix.copy(), p.fix_peak_logit
+        probe.diffs.append(probe_difference(rec))
+
+    def _judge_probe(self, rec: FrameRecord) -> None:
+        """After ``anchor_probe_frames`` probe frames: restart the online smoother at the
+        probe (its newest fix, else its pose; the covariance of the anchors' restart) when
+        its searches outscored the loop's by ``anchor_probe_margin`` on average and on more
+        than half of the frames scored, else refuse the anchors (``"probe"``)."""
+        probe, cfg = self._probe, self.cfg
+        if probe is None or len(probe.diffs) < cfg.anchor_probe_frames:
+            return
+        self._probe = None
+        d = np.array(probe.diffs, np.float64)
+        d = d[np.isfinite(d)]
+        mean = float(d.mean()) if len(d) else math.nan
+        wins = int((d > 0).sum())
+        if not (len(d) and mean >= cfg.anchor_probe_margin and 2 * wins > len(d)):
+            log.info("frame %s: the probe of refuting anchors scored no better than the loop "
+                     "(mean logit difference %.2f, %d of %d frames): no restart", rec.name,
+                     mean, wins, len(d))  # fmt: skip
+            rec.restart_refused = "probe"
+            return
+        pose = rec.probe_fix if np.all(np.isfinite(rec.probe_fix)) else probe.pose
+        log.warning("frame %s: the probe of refuting anchors outscored the loop (mean logit "
+                    "difference %.2f, %d of %d frames; %.1f m off): restarting it there",
+                    rec.name, mean, wins, len(d),
+                    float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
+        rec.prior, rec.prior_cov, rec.restarted_by = pose.copy(), probe.cov.copy(), "anchors"
+        self.smoother = None
+
     def _fuse(self, rec: FrameRecord) -> None:
         """The estimate: the iSAM2 update with the fix, or (no fusion) the fix itself, the
         prior where it failed."""
@@ -494,9 +590,13 @@ class SequentialLocalizer:
             rec.status = "used" if ok else rec.status
             return
         t0 = time.perf_counter()
-        self._judge_anchor(rec)
+        self._judge_probe(rec)
+        if not rec.relocalized:
+            self._judge_anchor(rec)
         if not rec.relocalized:
             self._judge_dissent(rec)
+        if rec.restarted_by == "fixes":  # the loop a probe was to be compared with is gone
+            self._probe = None
         decision = self._correct(rec, len(self.state.records))
         if rec.status not in NO_FIX_STATUSES or decision.used:
             rec.status = decision.reason
@@ -517,11 +617,12 @@ class SequentialLocalizer:
         C_anchor = fix_covariance(rec.anchor_cov, self.run_cfg.fusion.fix)
         rec.anchor_m2 = mahalanobis2(rec.anchor, rec.prior, rec.prior_cov + C_anchor)
         n = cfg.anchor_relocalize_after
-        if not n:
+        if not n or self._probe is not None or rec.restart_refused:
             return
-        recent = [rec]  # the window: the latest 2n anchors judged since the last restart
+        # the window: the latest 2n anchors judged since the last restart or probe refusal
+        recent = [rec]
         for r in reversed(self.state.records):
-            if len(recent) == 2 * n or r.relocalized:
+            if len(recent) == 2 * n or r.relocalized or r.restart_refused == "probe":
                 break
             if np.isfinite(r.anchor_m2):
                 recent.append(r)
@@ -534,6 +635,14 @@ class SequentialLocalizer:
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
             pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_restart_sigma_m)
+            if cfg.anchor_probe_frames:
+                log.info("frame %s: %d anchors refute the online estimate (%.1f m off): "
+                         "probing their place for %d frames", rec.name, int(support.sum()),
+                         float(np.hypot(*(pose - rec.prior)[:2])),
+                         cfg.anchor_probe_frames)  # fmt: skip
+                self._probe = _Probe(pose.copy(), cov.copy())
+                rec.probe_step, rec.probe, rec.probe_cov = 0, pose.copy(), cov.copy()
+                return
             if cfg.anchor_dissent_check and self._dissent_contradicts(pose, rec):
                 rec.restart_refused = "dissent"
                 return
@@ -749,6 +858,7 @@ class SequentialLocalizer:
         for k, rec in enumerate(tqdm(saved.records, desc="replay", unit="frame",
                                      disable=not self.cfg.progress)):  # fmt: skip
             self._replay(k, rec)
+        self._probe = probe_of(saved.records)
 
     def _replay(self, k: int, rec: FrameRecord) -> None:
         """Rebuild the odometry and the online smoother's state of record ``k``."""

@@ -54,6 +54,9 @@ class FrameRecord:
     fix_cov: np.ndarray = field(default_factory=_nan33)
     fix_failed: bool = True
     fix_quality: float = float("nan")  # the model's quality score of the fix, [0, 1]
+    # the search's logit of its strongest mode (its score: the attention-weighted mean
+    # similarity over the temperature), comparable between two searches of the same frame
+    fix_peak_logit: float = float("nan")
     status: str = "no_fix"
     mahalanobis2: float = float("nan")
     est: np.ndarray = field(default_factory=_nan3)
@@ -72,9 +75,19 @@ class FrameRecord:
     # "" when nothing did (:attr:`relocalized`)
     restarted_by: str = ""
     # why refuting anchors did not restart it at this frame: "dissent" (the loop's dissenting
-    # first fixes contradict them, SmoothConfig.anchor_dissent_check) or "consensus" (its
-    # first fixes agree with it, SmoothConfig.anchor_consensus_veto); "" otherwise
+    # first fixes contradict them, SmoothConfig.anchor_dissent_check), "consensus" (its
+    # first fixes agree with it, SmoothConfig.anchor_consensus_veto) or "probe" (the probe
+    # of their place, ending here, scored no better than the loop); "" otherwise
     restart_refused: str = ""
+    # the probe of refuting anchors (SmoothConfig.anchor_probe_frames): its step at this frame
+    # (0 the frame the anchors refuted the loop at, then 1, 2, ...; -1: no probe), its pose
+    # (the anchors' pose moved here by the odometry), the covariance a restart would get,
+    # and the probe's fix searched around that pose with its search logit
+    probe_step: int = -1
+    probe: np.ndarray = field(default_factory=_nan3)
+    probe_cov: np.ndarray = field(default_factory=_nan33)
+    probe_fix: np.ndarray = field(default_factory=_nan3)
+    probe_peak_logit: float = float("nan")
     # the causal batch's pose and world covariance of the frame before, which the online
     # smoother restarted from before this frame's prediction (SmoothConfig.
     # rebatch_every_frames); NaN: no restart

@@ -115,11 +115,14 @@ def build_summary(r: SmoothResult) -> dict[str, Any]:
             "anchors": [x.name for x in records if x.restarted_by == "anchors"],
             "dissent_relocalize_after": cfg.dissent_relocalize_after,
             "fixes": [x.name for x in records if x.restarted_by == "fixes"],
-            # frames whose refuting anchors were overruled by the loop's own first fixes
+            # frames whose refuting anchors were overruled: by the loop's own first fixes
+            # (dissent, consensus) or by the probe of their place ending there (probe)
             "anchors_refused": {
                 why: [x.name for x in records if x.restart_refused == why]
-                for why in ("dissent", "consensus")
+                for why in ("dissent", "consensus", "probe")
             },
+            "anchor_probe_frames": cfg.anchor_probe_frames,
+            "probes": [x.name for x in records if x.probe_step == 0],
         }
     if r.sat_cache is not None:
         summary["sat_cache"] = dict(r.sat_cache)

@@ -47,6 +47,8 @@ SMOOTH_BAD = [
     ("anchor_agree_m=0", "anchor_agree_m: must be > 0 and <= 1000, got 0"),
     ("anchor_restart_sigma_m=-1", "anchor_restart_sigma_m: must be >= 0 and <= 1000, got -1"),
     ("anchor_consensus_veto=1.5", "anchor_consensus_veto: must be >= 0 and <= 1, got 1.5"),
+    ("anchor_probe_frames=-2", "anchor_probe_frames: must be >= 0 and <= 1000, got -2"),
+    ("anchor_probe_margin=.nan", "anchor_probe_margin: must be >= 0 and <= 1000"),
     ("anchor_agree_deg=200", "anchor_agree_deg: must be > 0 and <= 180, got 200"),
     ("dissent_relocalize_after=-1", "dissent_relocalize_after: must be >= 0 and <= 1000"),
     ("anchor_dissent_check=maybe", "anchor_dissent_check"),
