@@ -340,6 +340,20 @@ def test_multi_frame_fixes_and_the_search_alternatives(synth_root: Path, tmp_pat
                                            c3["fix_east_m"][1:][later])  # fmt: skip
     with pytest.raises(ConfigError, match="fix_frames"):
         _cfg(synth_root, "single", "fix_frames=3")
+    # each fix carries its search logit, each alternative its own (no higher: the modes
+    # come strongest first), and the online choice may weigh them (hypotheses.logit_weight)
+    from sibcl_fg.sequential.localizer import SequentialLocalizer
+
+    loc = SequentialLocalizer(_cfg(synth_root, "offline", "fusion.hypotheses.logit_weight=1"),
+                              model=model)  # fmt: skip
+    loc.run(tmp_path / "logits")
+    fixed = [r for r in loc.state.records if r.has_fix and not r.fix_failed]
+    assert fixed and all(np.isfinite(r.fix_peak_logit) for r in fixed)
+    with_alts = [r for r in fixed if len(r.alternatives)]
+    assert with_alts
+    for r in with_alts:
+        assert r.alternatives_logit.shape == (len(r.alternatives),)
+        assert np.all(r.alternatives_logit <= r.fix_peak_logit + 1e-9)
 
 
 def test_offline_batch_weighs_the_fixes_the_online_gate_refused(

@@ -112,11 +112,17 @@ class HypothesisConfig:
     relocalize_window: int = 50  # frames
     relocalize_radius_m: float = 2.0  # m
     relocalize_yaw_deg: float = 10.0  # deg
+    # online: a frame's candidate (its first fix or an alternative) is the one with the
+    # largest logit_weight * (search logit) - Mahalanobis^2 / 2 to the prediction: a
+    # max-mixture whose weights are the search's own (1: its softmax, as trained); 0: the one
+    # nearest the prediction, whatever the search thought of it (per search logit)
+    logit_weight: float = 0.0
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
 
         check_range("max_rounds", self.max_rounds, ge=0)
+        check_range("logit_weight", self.logit_weight, ge=0, le=100)
         check_range("relocalize_min_support", self.relocalize_min_support, ge=0)
         check_range("relocalize_window", self.relocalize_window, ge=1)
         check_range("relocalize_radius_m", self.relocalize_radius_m, gt=0)

@@ -235,6 +235,7 @@ class OnlineSmoother:
         failed: bool,
         quality: float = 1.0,
         alternatives: Alternatives = None,
+        logits: np.ndarray | None = None,
     ) -> tuple[FixDecision, np.ndarray | None, np.ndarray | None]:
         """The gate: (decision, pose, floored world covariance) in the documented order."""
         fcfg = self.cfg.fix
@@ -262,7 +263,7 @@ class OnlineSmoother:
         # than any other: the search's best mode, unless the gate rules it out
         vague = pred_sigma_m > VAGUE_PREDICTION_SIGMA_M
         first_ok = cands[0] is not None and vague and (not gating or m2[0] <= fcfg.gate_chi2)
-        best = 0 if first_ok else int(np.argmin(m2))
+        best = 0 if first_ok else self._nearest(m2, logits)
         if not math.isfinite(m2[best]):
             return FixDecision(False, "non_finite", math.nan), None, None
         T_fix, C_fix = cands[best]
@@ -291,6 +292,22 @@ class OnlineSmoother:
         self._gated.clear()
         T_fix, C_fix = cands[chosen]
         return FixDecision(True, "used", float(m2[chosen]), chosen), T_fix, C_fix
+
+    def _nearest(self, m2: np.ndarray, logits: np.ndarray | None) -> int:
+        """The candidate nearest the prediction: the smallest Mahalanobis^2, or with
+        ``hypotheses.logit_weight`` and the candidates' search logits the largest
+        ``weight * logit - m2 / 2`` (a candidate without a finite logit: by m2 alone, as the
+        weakest mode)."""
+        w = self.cfg.hypotheses.logit_weight
+        if not w or logits is None or len(logits) != len(m2):
+            return int(np.argmin(m2))
+        lg = np.asarray(logits, np.float64)
+        ok = np.isfinite(lg)
+        if not ok.any():
+            return int(np.argmin(m2))
+        lg = np.where(ok, lg, lg[ok].min()) - lg[ok].max()
+        score = np.where(np.isfinite(m2), w * lg - 0.5 * m2, -math.inf)
+        return int(np.argmax(score))
 
     def _remember_gated(self, cands: list[tuple[np.ndarray, np.ndarray] | None]) -> None:
         """Keep a gated frame's candidates with the pose the odometry gives it now."""
@@ -334,6 +351,7 @@ class OnlineSmoother:
         failed: bool = False,
         quality: float = 1.0,
         alternatives: Alternatives = None,
+        logits: np.ndarray | None = None,
     ) -> FixDecision:
         """Gate the fix of the newest node, add it if accepted, run one iSAM2 update.
 
@@ -347,12 +365,14 @@ class OnlineSmoother:
         :data:`VAGUE_PREDICTION_SIGMA_M` the first fix when it passes the gate. Once
         ``fix.gate_reset_after`` fixes in a row were gated, a candidate re-localizes the
         estimate only when enough of the gated fixes before it agree with it
-        (``hypotheses.relocalize_min_support``). Call once after every :meth:`predict`.
+        (``hypotheses.relocalize_min_support``). ``logits``: the search logits of the fix and
+        its alternatives, (1 + K,), for ``hypotheses.logit_weight``. Call once after every
+        :meth:`predict`.
         """
         if not self._pending:
             raise RuntimeError("correct() called without a predict() before it")
         decision, T_fix, C_fix = self._decide(fix_pose, fix_cov_world, bool(failed),
-                                              float(quality), alternatives)  # fmt: skip
+                                              float(quality), alternatives, logits)  # fmt: skip
         if decision.used:
             # linearise the new node at the Gaussian (Kalman) fusion of prediction and fix: at
             # a vague prediction the fix residual would be many sigmas and the robust kernel

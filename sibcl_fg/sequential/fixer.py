@@ -213,11 +213,12 @@ class SatelliteFixer:
         if not self.cfg.fix_alternatives or search is None:
             return
         poses = search.poses[0, 1:].detach().cpu().double().numpy()
-        ok = torch.isfinite(search.peak_logits[0, 1:]).cpu().numpy()
-        alts = [_to_local(self.frame, crop, a) for a, good in zip(poses, ok, strict=True)
-                if good and np.all(np.isfinite(a))]  # fmt: skip
+        logits = search.peak_logits[0, 1:].detach().cpu().double().numpy()
+        ok = np.isfinite(logits) & np.all(np.isfinite(poses), -1)
+        alts = [_to_local(self.frame, crop, a) for a in poses[ok]]
         if not alts:
             return
+        rec.alternatives_logit = logits[ok].copy()
         widen = np.diag([ALTERNATIVE_SIGMA_M**2, ALTERNATIVE_SIGMA_M**2,
                          math.radians(ALTERNATIVE_SIGMA_YAW_DEG) ** 2])  # fmt: skip
         rec.alternatives = np.stack(alts)

@@ -763,9 +763,12 @@ class SequentialLocalizer:
         fix = rec.fix if rec.has_fix and own else None
         alternatives = (rec.alternatives, rec.alternatives_cov) \
             if len(rec.alternatives) and own else None  # fmt: skip
+        logits = None
+        if alternatives is not None and len(rec.alternatives_logit) == len(rec.alternatives):
+            logits = np.concatenate([[rec.fix_peak_logit], rec.alternatives_logit])
         decision = self.smoother.correct(fix, rec.fix_cov if fix is not None else None,
                                          failed=rec.fix_failed, quality=rec.fix_quality,
-                                         alternatives=alternatives)  # fmt: skip
+                                         alternatives=alternatives, logits=logits)  # fmt: skip
         rec.hypothesis = decision.hypothesis if decision.used else 0
         return decision
 

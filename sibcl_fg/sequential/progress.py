@@ -56,7 +56,7 @@ def plain_config(cfg: Any) -> dict[str, Any]:
     return json.loads(json.dumps(to_dict(cfg)))
 
 
-_RAGGED = ("alternatives", "alternatives_cov")
+_RAGGED = ("alternatives", "alternatives_cov", "alternatives_logit")
 """Record fields with a per-frame length (saved padded with NaN rows)."""
 
 

@@ -65,6 +65,7 @@ class FrameRecord:
     # the search's other modes: poses (K, 3) and world covariances (K, 3, 3) in the local frame
     alternatives: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     alternatives_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    alternatives_logit: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,)
     hypothesis: int = 0  # the candidate the online fusion used (0: the fix)
     # the anchor fix (SmoothConfig.anchor_every_frames): from the frame's own coarse prior
     anchor: np.ndarray = field(default_factory=_nan3)

@@ -86,6 +86,33 @@ def test_online_uses_the_candidate_nearest_the_prediction():
     np.testing.assert_allclose(sm.estimate()[0][:2], best[:2], atol=0.1)
 
 
+def test_online_weighs_candidates_by_their_search_logits_with_logit_weight():
+    """Two candidates inside the gate, the alternative nearer the prediction: by default the
+    nearer is used; with ``hypotheses.logit_weight`` 1 the first fix, whose search logit is
+    4 higher, wins while its extra Mahalanobis^2 / 2 is smaller than that, and loses beyond;
+    no logits (or a wrong count) is the default rule."""
+    cov = np.diag([0.09, 0.09, 1e-3])
+    first, alt = np.array([1.0, 0.0, 0.0]), np.array([[0.1, 0.0, 0.0]])
+
+    def chosen(logit_weight: float, logits, first_east_m: float = 1.0) -> int:
+        cfg = from_dict(FusionConfig, {"hypotheses": {"logit_weight": logit_weight}})
+        sm = OnlineSmoother(cfg, np.zeros(3), np.diag([0.04, 0.04, 1e-3]))
+        f = first.copy()
+        f[0] = first_east_m
+        dec = sm.correct(f, cov, alternatives=(alt, cov[None]), logits=logits)
+        assert dec.used
+        return dec.hypothesis
+
+    assert chosen(0.0, np.array([30.0, 26.0])) == 1
+    assert chosen(1.0, np.array([30.0, 26.0])) == 0  # m2 7.7 vs 0.08: 4 - 3.8 > 0
+    assert chosen(1.0, np.array([30.0, 26.0]), first_east_m=1.2) == 1  # m2 11.1: 4 < 5.5
+    assert chosen(1.0, np.array([26.0, 30.0])) == 1
+    assert chosen(1.0, None) == 1 and chosen(1.0, np.array([30.0])) == 1
+    assert chosen(1.0, np.array([np.nan, 30.0])) == 1  # no logit: the weakest mode
+    with pytest.raises(ConfigError, match="logit_weight"):
+        from_dict(FusionConfig, {"hypotheses": {"logit_weight": -1}})
+
+
 def test_relocalization_needs_fixes_that_agree():
     # confidently wrong start; fixes are random (no two agree): the estimate stays gated
     # instead of jumping to one of them; consistent fixes do re-localize it
