@@ -590,7 +590,8 @@ def _probe_run(loop: np.ndarray, anchors: np.ndarray, best: np.ndarray, slope: f
     from sibcl_fg.sequential.config import SmoothConfig
     from sibcl_fg.sequential.records import FrameRecord
 
-    loc = _judging_stub(SmoothConfig(anchor_every_frames=10, anchor_warmup_frames=0, **cfg))
+    loc = _judging_stub(SmoothConfig(**{"anchor_every_frames": 10, "anchor_warmup_frames": 0,
+                                        **cfg}))  # fmt: skip
     fixer = _ScoringFixer(best, slope)
     loc.m = SimpleNamespace(fixer=fixer)
     events: list[Any] = []
@@ -622,7 +623,8 @@ def test_refuting_anchors_restart_the_loop_only_where_a_probe_outscores_it() -> 
     a probe fix around it (moved by the odometry), searched in the loop's window, and the
     loop restarts at frame 36 at the probe's fix only when the probes outscore the loop's own
     fixes (search logits) by the margin; else the anchors are refused ("probe") and the
-    count starts afresh. A probe under way is rebuilt from the records (a resumed run)."""
+    count starts afresh. No probe in the warm-up or for a place inside the loop's own search
+    window. A probe under way is rebuilt from the records (a resumed run)."""
     import math
 
     from sibcl_fg.fusion.se2 import compose
@@ -653,6 +655,12 @@ def test_refuting_anchors_restart_the_loop_only_where_a_probe_outscores_it() -> 
     # without probes the anchors restart at once (the first fixes here agree with nothing)
     assert _probe_run(wrong, T_gt, T_gt, slope=0.5, anchor_probe_frames=0,
                       anchor_consensus_veto=0.0)[1][0] == 30  # fmt: skip
+    # in the warm-up, or with the anchors' place inside the loop's own search window (3 m
+    # here), no probe: the restart comes at once (the consensus veto off)
+    assert _probe_run(wrong, T_gt, T_gt, slope=0.5, anchor_warmup_frames=40,
+                      anchor_consensus_veto=0.0)[1][0] == 30  # fmt: skip
+    loc, events = _probe_run(moved(-2.5), T_gt, T_gt, slope=0.5, anchor_consensus_veto=0.0)
+    assert events[0] == 30 and loc.m.fixer.calls == 0
     # mid-probe (frame 33 done): the records give back the probe's pose and scores
     loc, _ = _probe_run(wrong, T_gt, T_gt, slope=0.5, stop=34)
     again = probe_of(loc.state.records)

@@ -635,7 +635,7 @@ class SequentialLocalizer:
                                    cfg.anchor_agree_m, cfg.anchor_agree_deg, n)  # fmt: skip
         if support is not None:
             pose, cov = restart_pose(ests, anchors, support, C_anchor, cfg.anchor_restart_sigma_m)
-            if cfg.anchor_probe_frames:
+            if cfg.anchor_probe_frames and self._probe_fair(pose, rec):
                 log.info("frame %s: %d anchors refute the online estimate (%.1f m off): "
                          "probing their place for %d frames", rec.name, int(support.sum()),
                          float(np.hypot(*(pose - rec.prior)[:2])),
@@ -654,6 +654,19 @@ class SequentialLocalizer:
                         float(np.hypot(*(pose - rec.prior)[:2])))  # fmt: skip
             rec.prior, rec.prior_cov, rec.restarted_by = pose, cov, "anchors"
             self.smoother = None
+
+    def _probe_fair(self, pose: np.ndarray, rec: FrameRecord) -> bool:
+        """True when a probe can compare the anchors' place with the loop: after the warm-up
+        (a young loop stands on one frame's fix, which the warm-up anchors outvote) and with
+        that place outside the loop's own search window (3 sigma of the prediction, at least
+        ``fix_search_min_m``: a window holding both places already chose between them, and a
+        wider window's best mode would outscore any probe)."""
+        if len(self.state.records) < self.cfg.anchor_warmup_frames or rec.prior_cov is None:
+            return False
+        C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
+        sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
+        window_m = max(3.0 * sigma, self.cfg.fix_search_min_m)
+        return bool(np.hypot(*(pose - rec.prior)[:2]) > window_m)
 
     def _first_fix_m2(self, rec: FrameRecord) -> float:
         """Mahalanobis^2 of the frame's first fix (the search's strongest mode) to its
