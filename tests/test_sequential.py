@@ -661,6 +661,9 @@ def test_refuting_anchors_restart_the_loop_only_where_a_probe_outscores_it() -> 
                       anchor_consensus_veto=0.0)[1][0] == 30  # fmt: skip
     loc, events = _probe_run(moved(-2.5), T_gt, T_gt, slope=0.5, anchor_consensus_veto=0.0)
     assert events[0] == 30 and loc.m.fixer.calls == 0
+    # nor with multi-frame fixes (the loop's searches score more points than a probe)
+    loc, events = _probe_run(wrong, T_gt, T_gt, slope=0.5, fix_frames=3, anchor_consensus_veto=0.0)
+    assert events[0] == 30 and loc.m.fixer.calls == 0
     # mid-probe (frame 33 done): the records give back the probe's pose and scores
     loc, _ = _probe_run(wrong, T_gt, T_gt, slope=0.5, stop=34)
     again = probe_of(loc.state.records)

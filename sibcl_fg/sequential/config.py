@@ -128,8 +128,8 @@ class SmoothConfig:
     # (search logits, :attr:`FrameRecord.fix_peak_logit`) by anchor_probe_margin on average
     # and on most of the N frames; else the anchors are refused ("probe"). Both places
     # scored on the same images, in place of the dissent and consensus checks (which apply
-    # with 0, in the warm-up, and where the anchors' place lies inside the loop's own search
-    # window: that search already chose) (frames; N extra fixes a probe)
+    # with 0, in the warm-up, with fix_frames > 1, and where the anchors' place lies inside
+    # the loop's own search window: that search already chose) (frames; N extra fixes a probe)
     anchor_probe_frames: int = 6
     anchor_probe_margin: float = 1.0  # search logits
     # online: among the latest 2 N frames since the last restart, N whose first fix (the

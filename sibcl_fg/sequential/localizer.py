@@ -660,8 +660,11 @@ class SequentialLocalizer:
         (a young loop stands on one frame's fix, which the warm-up anchors outvote) and with
         that place outside the loop's own search window (3 sigma of the prediction, at least
         ``fix_search_min_m``: a window holding both places already chose between them, and a
-        wider window's best mode would outscore any probe)."""
+        wider window's best mode would outscore any probe). Not with multi-frame fixes: the
+        loop's searches score more points than a probe's single frame."""
         if len(self.state.records) < self.cfg.anchor_warmup_frames or rec.prior_cov is None:
+            return False
+        if self.cfg.fix_frames > 1:
             return False
         C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
         sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
