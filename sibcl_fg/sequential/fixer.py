@@ -95,13 +95,21 @@ def search_window(
     window, e.g. the paper's prior box of frame 0 or mode single)."""
     if getattr(model.cfg, "mode", "lm") != "search" or rec.prior_cov is None:
         return None
-    C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
+    w = prior_window_m(rec.prior_cov, min_window_m)
+    if w is None:
+        return None
+    half = crop.gamma * crop.size / 2.0 - 5.0
+    return torch.tensor([min(w, half)], dtype=torch.float64)
+
+
+def prior_window_m(prior_cov: np.ndarray, min_window_m: float) -> float | None:
+    """m: 3 sigma of a prior's position covariance (its largest axis), at least
+    ``min_window_m`` (None: not finite); the search window before the crop's clamp."""
+    C = np.asarray(prior_cov, np.float64)[:2, :2]
     if not np.all(np.isfinite(C)):
         return None
     sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
-    half = crop.gamma * crop.size / 2.0 - 5.0
-    w = min(max(3.0 * sigma, min_window_m), half)
-    return torch.tensor([w], dtype=torch.float64)
+    return max(3.0 * sigma, float(min_window_m))
 
 
 def _to_local(frame: LocalFrame, crop: SatCrop, pose_crop: np.ndarray) -> np.ndarray:
@@ -261,5 +269,6 @@ __all__ = [
     "SatelliteFixer",
     "check_search_window",
     "load_model",
+    "prior_window_m",
     "search_window",
 ]

@@ -52,7 +52,7 @@ from sibcl_fg.runtime import available_cores, torch_threads
 
 from . import progress as P
 from .config import SmoothConfig
-from .fixer import SatelliteFixer, load_model
+from .fixer import SatelliteFixer, load_model, prior_window_m
 from .modes import MODES
 from .odometry_ahead import DriveSelection, OdometryAhead, register_frame
 from .records import FrameRecord, stack
@@ -666,10 +666,8 @@ class SequentialLocalizer:
             return False
         if self.cfg.fix_frames > 1:
             return False
-        C = np.asarray(rec.prior_cov, np.float64)[:2, :2]
-        sigma = math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (C + C.T)).max()), 0.0))
-        window_m = max(3.0 * sigma, self.cfg.fix_search_min_m)
-        return bool(np.hypot(*(pose - rec.prior)[:2]) > window_m)
+        window_m = prior_window_m(rec.prior_cov, self.cfg.fix_search_min_m)
+        return window_m is not None and bool(np.hypot(*(pose - rec.prior)[:2]) > window_m)
 
     def _first_fix_m2(self, rec: FrameRecord) -> float:
         """Mahalanobis^2 of the frame's first fix (the search's strongest mode) to its
