@@ -305,7 +305,7 @@ class OnlineSmoother:
         ok = np.isfinite(lg)
         if not ok.any():
             return int(np.argmin(m2))
-        lg = np.where(ok, lg, lg[ok].min()) - lg[ok].max()
+        lg = np.where(ok, lg, lg[ok].min())
         score = np.where(np.isfinite(m2), w * lg - 0.5 * m2, -math.inf)
         return int(np.argmax(score))
 

@@ -514,16 +514,24 @@ class SequentialLocalizer:
         every, k = self.cfg.anchor_every_frames, len(self.state.records)
         if not every or not self.mode.fuse or (k % every and k >= self.cfg.anchor_warmup_frames):
             return
-        probe = rec
+        second = rec
         if k > 0:
-            probe = FrameRecord(rec.index, rec.name, rec.timestamp, rec.gt, rec.roll_pitch,
-                                rec.height_m, prior=self._box_prior(rec))  # fmt: skip
-            assert self.m.fixer is not None
-            self.m.fixer.refine(fr, probe, key, history=False)
-            if self.cfg.fix_outlier_fraction > 0 and probe.status == "fix":
-                self.m.fixer.inject_outlier(probe, key + "#anchor")
-        if probe.status == "fix" and probe.has_fix:
-            rec.anchor, rec.anchor_cov = probe.fix.copy(), probe.fix_cov.copy()
+            second = self._second_fix(fr, rec, key, self._box_prior(rec))
+            if self.cfg.fix_outlier_fraction > 0 and second.status == "fix":
+                self.m.fixer.inject_outlier(second, key + "#anchor")
+        if second.status == "fix" and second.has_fix:
+            rec.anchor, rec.anchor_cov = second.fix.copy(), second.fix_cov.copy()
+
+    def _second_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str, prior: np.ndarray,
+                    prior_cov: np.ndarray | None = None) -> FrameRecord:  # fmt: skip
+        """A second fix of frame ``fr`` (an anchor's or a probe's) from ``prior`` (with
+        ``prior_cov``: the search window it spans), from the frame's own points only: a record
+        of its own, ``rec`` and the multi-frame history untouched."""
+        assert self.m.fixer is not None
+        second = FrameRecord(rec.index, rec.name, rec.timestamp, rec.gt, rec.roll_pitch,
+                             rec.height_m, prior=prior, prior_cov=prior_cov)  # fmt: skip
+        self.m.fixer.refine(fr, second, key, history=False)
+        return second
 
     def _probe_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str) -> None:
         """While a probe is under way: its pose moved to this frame by the odometry step and a
@@ -544,10 +552,7 @@ class SequentialLocalizer:
         rec.probe_step, rec.probe, rec.probe_cov = len(probe.diffs) + 1, probe.pose.copy(), \
             probe.cov.copy()  # fmt: skip
         if rec.status != "outage" and self.m.fixer is not None:
-            p = FrameRecord(rec.index, rec.name, rec.timestamp, rec.gt, rec.roll_pitch,
-                            rec.height_m, prior=probe.pose.copy(),
-                            prior_cov=np.asarray(rec.prior_cov).copy())  # fmt: skip
-            self.m.fixer.refine(fr, p, key, history=False)
+            p = self._second_fix(fr, rec, key, probe.pose.copy(), np.array(rec.prior_cov))
             if p.status == "fix" and p.has_fix and not p.fix_failed:
                 rec.probe_fix, rec.probe_peak_logit = p.fix.copy(), p.fix_peak_logit
         probe.diffs.append(probe_difference(rec))
