@@ -110,8 +110,12 @@ REBATCH = ("rebatch_every_frames=1", "fusion.fix.gate_chi2=1e-9", "fusion.fix.ma
            "anchor_warmup_frames=0")  # fmt: skip
 
 
+ACCUMULATE = ("anchor_accumulate_frames=3",)  # anchor volumes come back from the progress
+
+
 @pytest.mark.parametrize(("mode", "extra"), [("offline", ()), ("single", ()),
-                                             ("offline", REBATCH)])  # fmt: skip
+                                             ("offline", REBATCH),
+                                             ("offline", ACCUMULATE)])  # fmt: skip
 def test_a_killed_run_resumes_to_the_uninterrupted_result(
     synth_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, mode: str, extra: tuple
 ) -> None:
@@ -119,7 +123,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(
     full = tmp_path / "full"
     s_full = smooth(_cfg(synth_root, mode, *extra), full, model=model)
     assert _complete(full)
-    if extra:
+    if extra == REBATCH:
         assert s_full["online_restarts"]["rebatch"][:2] == ["0000000003", "0000000004"]
     if mode == "offline":  # the refused anchor restarts are listed by reason
         refused = s_full["online_restarts"]["anchors_refused"]

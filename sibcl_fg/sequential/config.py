@@ -94,6 +94,13 @@ class SmoothConfig:
     # nothing to stand on yet, and a confident wrong first fix would lock it until the
     # regular anchors refute it (anchor_relocalize_after of them: 30+ frames)
     anchor_warmup_frames: int = 10
+    # an anchor from many frames (:mod:`sibcl_fg.sequential.accumulate`): the search volumes
+    # of the anchors of the latest N frames (this one included, the odometry unbroken between
+    # them) summed on this frame's lattice, the best node refined (a search of
+    # fix_search_min_m around it); one frame along a repetitive road rarely tells its true
+    # place from the neighbouring modes, frames metres apart do (frames; 0 or 1: the frame's
+    # own anchor search alone)
+    anchor_accumulate_frames: int = 0
     # online: among the latest 2 N anchors, N that disagree with the estimate (Mahalanobis^2
     # over fusion.fix.gate_chi2) and agree with each other (one rigid correction within
     # anchor_agree_m / anchor_agree_deg), with fewer than half as many agreeing with the
@@ -170,6 +177,8 @@ class SmoothConfig:
         check_range("fix_search_min_m", self.fix_search_min_m, gt=0, le=1000)
         check_range("anchor_every_frames", self.anchor_every_frames, ge=0)
         check_range("anchor_warmup_frames", self.anchor_warmup_frames, ge=0, le=100_000)
+        check_range("anchor_accumulate_frames", self.anchor_accumulate_frames, ge=0,
+                    le=100_000)  # fmt: skip
         check_range("anchor_relocalize_after", self.anchor_relocalize_after, ge=0, le=1000)
         check_range("dissent_relocalize_after", self.dissent_relocalize_after, ge=0, le=1000)
         check_range("anchor_agree_m", self.anchor_agree_m, gt=0, le=1000)

@@ -25,6 +25,7 @@ from sibcl_fg.data.satmap import SatCrop, SatelliteCoverageError
 from sibcl_fg.fusion.se2 import compose, inverse, wrap_rad
 from sibcl_fg.geometry.geodesy import LocalFrame
 
+from .accumulate import SearchVolume
 from .config import SmoothConfig
 from .records import FrameRecord
 from .satcache import SatFeatureCache
@@ -139,6 +140,9 @@ class SatelliteFixer:
         # the point sets of the last fix_frames - 1 frames, each with its pose (dx_m, dy_m,
         # dyaw_rad) in the levelled frame of the newest frame: a multi-frame fix joins them
         self._history: deque[tuple[Any, np.ndarray]] = deque()
+        # the search volume of the latest refinement (None: no search, or it failed): the
+        # localizer keeps the anchors' (:mod:`.accumulate`)
+        self.last_volume: SearchVolume | None = None
 
     def refine(
         self,
@@ -155,6 +159,7 @@ class SatelliteFixer:
         second fix of the same frame (an anchor) from its own points only, the multi-frame
         history untouched."""
         t0 = time.perf_counter()
+        self.last_volume = None
         lat_p, lon_p, _ = self.frame.to_latlon(np.array([rec.prior[0], rec.prior[1]]))
         g0 = self.cache.gafe_ms
         try:
@@ -243,6 +248,13 @@ class SatelliteFixer:
         search = pred.get("search")
         if search is not None:
             rec.fix_peak_logit = float(search.peak_logits[0, 0])
+            if not bool(search.failed[0]):
+                yaw = search.yaw_offsets
+                self.last_volume = SearchVolume(
+                    search.log_prob[0].detach().cpu().float().numpy().copy(),
+                    np.asarray(rec.prior, np.float64).copy(), float(search.step_m[0]),
+                    float(yaw[1] - yaw[0]) if len(yaw) > 1 else 0.0,
+                )  # fmt: skip
         if failed or not np.all(np.isfinite(pose_crop)):
             rec.status = "failed"
             return

@@ -44,13 +44,14 @@ from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
 from sibcl_fg.fusion.anchors import fix_cost, mahalanobis2, refuting_anchors, restart_pose
 from sibcl_fg.fusion.calibration import apply_calibration
-from sibcl_fg.fusion.se2 import between, compose
+from sibcl_fg.fusion.se2 import between, compose, inverse, wrap_rad
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
 from sibcl_fg.odometry.kiss import KissOdometry, planar_deltas
 from sibcl_fg.runtime import available_cores, torch_threads
 
 from . import progress as P
+from .accumulate import SearchVolume, accumulate
 from .config import SmoothConfig
 from .fixer import SatelliteFixer, load_model, prior_window_m
 from .modes import MODES
@@ -521,6 +522,52 @@ class SequentialLocalizer:
                 self.m.fixer.inject_outlier(second, key + "#anchor")
         if second.status == "fix" and second.has_fix:
             rec.anchor, rec.anchor_cov = second.fix.copy(), second.fix_cov.copy()
+        volume = self.m.fixer.last_volume  # the anchor search's (frame 0: the frame's own)
+        if self.cfg.anchor_accumulate_frames > 1 and volume is not None:
+            rec.anchor_volume, rec.anchor_lattice = volume.log_prob, volume.lattice
+            self._accumulated_anchor(fr, rec, key, volume)
+
+    def _older_volumes(self, n: int) -> tuple[list[SearchVolume], np.ndarray]:
+        """The anchor volumes kept by the latest ``n - 1`` records (the odometry unbroken
+        from each to the frame being done) and their poses (M, 3) in that frame."""
+        records, deltas = self.state.records, self.state.deltas
+        k = len(records)  # the frame being done is record k; deltas[m]: step m -> m + 1
+        older, poses = [], []
+        T = np.zeros(3)
+        for m in range(k - 1, max(k - n, -1), -1):
+            d = deltas[m] if m < len(deltas) else None
+            if d is None or not np.all(np.isfinite(d)):
+                break
+            T = compose(T, inverse(np.asarray(d, np.float64)))  # X_m = X_m+1 * d_m^-1
+            r = records[m]
+            if r.anchor_volume.size and np.all(np.isfinite(r.anchor_lattice)):
+                older.append(SearchVolume.from_stored(r.anchor_volume, r.anchor_lattice))
+                poses.append(T.copy())
+        return older, np.array(poses).reshape(-1, 3)
+
+    def _accumulated_anchor(self, fr: SequenceFrame, rec: FrameRecord, key: str,
+                            volume: SearchVolume) -> None:  # fmt: skip
+        """The anchor from the volumes of the latest ``anchor_accumulate_frames`` frames
+        (:func:`accumulate`): its best node refined by a search of ``fix_search_min_m``
+        around it, unless the frame's own anchor already lies there (one lattice step and
+        one yaw bin)."""
+        older, poses = self._older_volumes(self.cfg.anchor_accumulate_frames)
+        if not older:
+            return
+        _, best = accumulate(volume, older, poses)
+        rec.anchor_accumulated = len(older) + 1
+        if np.all(np.isfinite(rec.anchor)):
+            off = best - rec.anchor
+            if (np.hypot(*off[:2]) <= volume.step_m
+                    and abs(float(wrap_rad(np.array(off[2])))) <= volume.yaw_step_rad):  # fmt: skip
+                return
+        sigma_m = self.cfg.fix_search_min_m / 3.0
+        cov = np.diag([sigma_m**2, sigma_m**2, max(volume.yaw_step_rad, 1e-3) ** 2])
+        acc = self._second_fix(fr, rec, key, best, cov)
+        if self.cfg.fix_outlier_fraction > 0 and acc.status == "fix":
+            self.m.fixer.inject_outlier(acc, key + "#anchor")
+        if acc.status == "fix" and acc.has_fix and not acc.fix_failed:
+            rec.anchor, rec.anchor_cov = acc.fix.copy(), acc.fix_cov.copy()
 
     def _second_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str, prior: np.ndarray,
                     prior_cov: np.ndarray | None = None) -> FrameRecord:  # fmt: skip

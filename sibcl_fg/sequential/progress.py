@@ -58,6 +58,9 @@ def plain_config(cfg: Any) -> dict[str, Any]:
 
 _RAGGED = ("alternatives", "alternatives_cov", "alternatives_logit")
 """Record fields with a per-frame length (saved padded with NaN rows)."""
+_VOLUMES = ("anchor_volume",)
+"""Record fields kept by some frames only, of one shape in a run (saved NaN-filled where
+missing, read back empty)."""
 
 
 def _pack_records(records: list[FrameRecord]) -> dict[str, np.ndarray]:
@@ -71,6 +74,9 @@ def _pack_records(records: list[FrameRecord]) -> dict[str, np.ndarray]:
             k = max([len(v) for v in values] + [0])
             values = [np.concatenate([v, np.full((k - len(v), *v.shape[1:]), np.nan)])
                       for v in values]  # fmt: skip
+        if f.name in _VOLUMES:
+            shape = next((v.shape for v in values if v.size), (0, 0, 0))
+            values = [v if v.size else np.full(shape, np.nan, np.float32) for v in values]
         out[f"record.{f.name}"] = np.array(values)
     return out
 
@@ -86,6 +92,8 @@ def _unpack_records(z: Any) -> list[FrameRecord]:
             value = z[f"record.{f.name}"][k]
             convert = _CONVERT.get(str(f.type))
             kw[f.name] = convert(value) if convert else np.array(value, np.float64)
+            if f.name in _VOLUMES and not np.isfinite(value).any():
+                kw[f.name] = np.zeros((0, 0, 0), np.float32)
             if f.name in _RAGGED and len(value):  # drop the NaN padding rows
                 kw[f.name] = kw[f.name][np.isfinite(kw[f.name]).reshape(len(value), -1).all(-1)]
         if not z["prior_cov_given"][k]:

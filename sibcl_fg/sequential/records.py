@@ -71,6 +71,12 @@ class FrameRecord:
     anchor: np.ndarray = field(default_factory=_nan3)
     anchor_cov: np.ndarray = field(default_factory=_nan33)
     anchor_m2: float = float("nan")  # its Mahalanobis^2 to the online prediction
+    # the anchor search's volume (SmoothConfig.anchor_accumulate_frames): log-probabilities
+    # (K, W, W) and their lattice (:data:`~sibcl_fg.sequential.accumulate.LATTICE_FIELDS`);
+    # empty / NaN: none kept
+    anchor_volume: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 0), np.float32))
+    anchor_lattice: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    anchor_accumulated: int = 0  # the volumes the anchor was accumulated from (0: none)
     # what restarted the online smoother at this frame: "anchors" (its refuting anchors) or
     # "fixes" (the loop's own dissenting first fixes, SmoothConfig.dissent_relocalize_after);
     # "" when nothing did (:attr:`relocalized`)
