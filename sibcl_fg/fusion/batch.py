@@ -288,8 +288,13 @@ def _prepare(
     jumps, offset0 = np.zeros(0, dtype=int), None
     if cfg.map_bias.enabled:
         first = np.argmax(valid, 1)
-        fix_en = cand_pose[np.arange(n), first, :2]
-        jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_en, start[:, :2], valid.any(1))
+        fix_first = cand_pose[np.arange(n), first]
+        # the jumps are in fix minus dead reckoning (moved onto the fixes), never minus the
+        # start: an online pass that followed the shifted fixes hides every jump
+        ref = fix_aligned_start(dead, fix_first, valid.any(1))
+        ref = dead if ref is None else ref
+        jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_first[:, :2], ref[:, :2],
+                                           valid.any(1))  # fmt: skip
         offset0 = map_bias.jump_offsets(n, jumps, steps)
         log.info("batch: map offset may jump at frames %s", jumps.tolist())
     if anchors is None:

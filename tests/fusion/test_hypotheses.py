@@ -188,6 +188,20 @@ def test_map_bias_absorbs_a_shifted_region(shift_m):
     assert np.hypot(*(inside - shift_m)) < 0.6 and np.abs(biased.map_offset[:200]).max() < 0.3
 
 
+def test_map_bias_finds_the_region_from_a_start_that_followed_it():
+    """The closed loop's case: the batch starts from the online estimates, which followed the
+    shifted fixes (here: the fixes themselves, smoothed by nothing). The jumps are looked for
+    in fix minus dead reckoning, not minus that start, so the region is still absorbed."""
+    T_gt, odom, fix, cov, region = _shifted_region(3, (2.0, 0.0))
+    n = len(T_gt)
+    args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    cfg = from_dict(FusionConfig, {"map_bias": {"enabled": True}})
+    res = solve_batch(cfg, *args, initial=fix.copy())
+    err = position_errors_m(res.poses, T_gt)
+    assert np.median(err[region]) < 0.5 and np.median(err[~region]) < 0.2
+    assert np.hypot(*(np.median(res.map_offset[region], 0) - [2.0, 0.0])) < 0.6
+
+
 def test_map_bias_costs_little_on_a_right_map():
     T_gt, odom, fix, cov, _ = _shifted_region(8, None)
     n = len(T_gt)
