@@ -140,9 +140,10 @@ class SatelliteFixer:
         # the point sets of the last fix_frames - 1 frames, each with its pose (dx_m, dy_m,
         # dyaw_rad) in the levelled frame of the newest frame: a multi-frame fix joins them
         self._history: deque[tuple[Any, np.ndarray]] = deque()
-        # the search volume of the latest refinement (None: no search, or it failed): the
-        # localizer keeps the anchors' (:mod:`.accumulate`)
+        # the search volume of the latest refinement (None: no search, it failed, or no
+        # anchor_accumulate_frames): the localizer keeps the anchors' (:mod:`.accumulate`)
         self.last_volume: SearchVolume | None = None
+        self._keep_volume = cfg.anchor_accumulate_frames > 1
 
     def refine(
         self,
@@ -248,7 +249,7 @@ class SatelliteFixer:
         search = pred.get("search")
         if search is not None:
             rec.fix_peak_logit = float(search.peak_logits[0, 0])
-            if not bool(search.failed[0]):
+            if self._keep_volume and not bool(search.failed[0]):
                 yaw = search.yaw_offsets
                 self.last_volume = SearchVolume(
                     search.log_prob[0].detach().cpu().float().numpy().copy(),

@@ -515,15 +515,11 @@ class SequentialLocalizer:
         every, k = self.cfg.anchor_every_frames, len(self.state.records)
         if not every or not self.mode.fuse or (k % every and k >= self.cfg.anchor_warmup_frames):
             return
-        second = rec
-        if k > 0:
-            second = self._second_fix(fr, rec, key, self._box_prior(rec))
-            if self.cfg.fix_outlier_fraction > 0 and second.status == "fix":
-                self.m.fixer.inject_outlier(second, key + "#anchor")
+        second = self._anchor_fix(fr, rec, key, self._box_prior(rec)) if k > 0 else rec
         if second.status == "fix" and second.has_fix:
             rec.anchor, rec.anchor_cov = second.fix.copy(), second.fix_cov.copy()
         volume = self.m.fixer.last_volume  # the anchor search's (frame 0: the frame's own)
-        if self.cfg.anchor_accumulate_frames > 1 and volume is not None:
+        if volume is not None:  # kept with anchor_accumulate_frames only
             rec.anchor_volume, rec.anchor_lattice = volume.log_prob, volume.lattice
             self._accumulated_anchor(fr, rec, key, volume)
 
@@ -563,11 +559,19 @@ class SequentialLocalizer:
                 return
         sigma_m = self.cfg.fix_search_min_m / 3.0
         cov = np.diag([sigma_m**2, sigma_m**2, max(volume.yaw_step_rad, 1e-3) ** 2])
-        acc = self._second_fix(fr, rec, key, best, cov)
-        if self.cfg.fix_outlier_fraction > 0 and acc.status == "fix":
-            self.m.fixer.inject_outlier(acc, key + "#anchor")
+        acc = self._anchor_fix(fr, rec, key, best, cov)
         if acc.status == "fix" and acc.has_fix and not acc.fix_failed:
             rec.anchor, rec.anchor_cov = acc.fix.copy(), acc.fix_cov.copy()
+
+    def _anchor_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str, prior: np.ndarray,
+                    prior_cov: np.ndarray | None = None) -> FrameRecord:  # fmt: skip
+        """An anchor's second fix (:meth:`_second_fix`), replaced by the frame's simulated
+        anchor outlier where ``fix_outlier_fraction`` draws one (the same draw for the frame's
+        own anchor and its accumulated one)."""
+        second = self._second_fix(fr, rec, key, prior, prior_cov)
+        if self.cfg.fix_outlier_fraction > 0 and second.status == "fix":
+            self.m.fixer.inject_outlier(second, key + "#anchor")
+        return second
 
     def _second_fix(self, fr: SequenceFrame, rec: FrameRecord, key: str, prior: np.ndarray,
                     prior_cov: np.ndarray | None = None) -> FrameRecord:  # fmt: skip
