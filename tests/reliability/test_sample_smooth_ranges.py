@@ -43,6 +43,10 @@ SMOOTH_BAD = [
     ("fusion.fix.confirm_first=-1", "fusion.fix.confirm_first: must be >= 0 and <= 1000"),
     ("anchor_every_frames=-1", "anchor_every_frames: must be >= 0, got -1"),
     ("anchor_warmup_frames=-1", "anchor_warmup_frames: must be >= 0 and <= 100000, got -1"),
+    (
+        "anchor_accumulate_frames=-3",
+        "anchor_accumulate_frames: must be >= 0 and <= 100000, got -3",
+    ),
     ("anchor_relocalize_after=5000", "anchor_relocalize_after: must be >= 0 and <= 1000"),
     ("anchor_agree_m=0", "anchor_agree_m: must be > 0 and <= 1000, got 0"),
     ("anchor_restart_sigma_m=-1", "anchor_restart_sigma_m: must be >= 0 and <= 1000, got -1"),
