@@ -97,7 +97,7 @@ class _Drive:
     dead: np.ndarray  # (N, 3) dead reckoning from the prior
     step_m: np.ndarray  # (N-1,) distance travelled in each odometry step
     jumps: np.ndarray  # frames where the map offset may jump (map_bias)
-    offset0: np.ndarray | None  # (N, 2) the map offsets the jumps give (map_bias)
+    offset0: np.ndarray | None  # (N, 2) the map offsets the jumps give (None: no map offsets)
     anchor_pose: np.ndarray  # (N, 3) anchor fixes (NaN: none)
     anchor_cov: np.ndarray  # (N, 3, 3) their floored world covariances
     anchor_valid: np.ndarray  # (N,) usable anchors
@@ -159,7 +159,7 @@ def _graph(
     graph.add(drive.prior)
     for factor in drive.odometry:
         graph.add(factor)
-    biased = cfg.map_bias.enabled
+    biased = drive.offset0 is not None
     if biased:
         for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps):
             graph.add(factor)
@@ -213,12 +213,12 @@ def _optimise(
     values = gtsam.Values()
     for k, T in enumerate(start):
         values.insert(X(k), pose2(T))
-    if cfg.map_bias.enabled:
+    if drive.offset0 is not None:
         map_bias.insert_offsets(values, drive.offset0 if offset is None else offset)
     result = _lm(graph, values)
     poses = np.array([[result.atPose2(X(k)).x(), result.atPose2(X(k)).y(),
                        result.atPose2(X(k)).theta()] for k in range(n)])  # fmt: skip
-    offs = map_bias.read_offsets(result, n) if cfg.map_bias.enabled else None
+    offs = map_bias.read_offsets(result, n) if drive.offset0 is not None else None
     return _Solution(poses, offs, result)
 
 
@@ -295,7 +295,9 @@ def _prepare(
         ref = dead if ref is None else ref
         jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_first[:, :2], ref[:, :2],
                                            valid.any(1))  # fmt: skip
-        offset0 = map_bias.jump_offsets(n, jumps, steps)
+        # no jump, no offsets: the graph without them (a walk held at zero changes nothing
+        # but the batch's warm start)
+        offset0 = map_bias.jump_offsets(n, jumps, steps) if len(jumps) else None
         log.info("batch: map offset may jump at frames %s", jumps.tolist())
     if anchors is None:
         a_pose, a_cov, a_valid = np.full((n, 3), np.nan), np.broadcast_to(np.eye(3), (n, 3, 3)), \
@@ -354,7 +356,7 @@ def _solve_from(
     # the first usable candidate (the fix itself unless it is unusable)
     choice = np.where(drive.valid.any(1), np.argmax(drive.valid, 1), -1)
     graph = _graph(cfg, drive, choice)
-    if cfg.map_bias.enabled and _kernel(cfg) == "gm":
+    if drive.offset0 is not None and _kernel(cfg) == "gm":
         # a bounded kernel gives the fixes of a shifted region no pull on its offset once they
         # are a few sigmas off: reach the offsets under Cauchy first, then bound the costs
         # (one step of graduated non-convexity; from the plain start gm stopped with the
@@ -515,7 +517,10 @@ def solve_batch(
         C_body = np.stack([marginals.marginalCovariance(X(k)) for k in ks])
         covs[list(ks)] = body_to_world_cov(C_body, sol.poses[list(ks), 2])
     n_anchor_in = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
-    return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, sol.offset,
+    offset = sol.offset
+    if offset is None and cfg.map_bias.enabled:
+        offset = np.zeros((len(sol.poses), 2))
+    return BatchResult(sol.poses, covs, choice >= 0, choice, inlier, fallback, rounds, offset,
                        ref.verdict, ref.n_anchors, n_anchor_in, ref.inliers_of_loop,
                        int(drive.valid.any(1).sum()))  # fmt: skip
 

@@ -173,6 +173,10 @@ class MapBiasConfig:
     jump_window: int = 20  # frames
     jump_min_m: float = 1.0  # m
     jump_sigma_m: float = 3.0  # m, the sigma of the walk's step at a jump
+    # m, a run of jumps is a region of the map (kept) when its steps sum to within this of
+    # zero: the map shifts back on leaving it; a step nothing takes back is the odometry's
+    # or a fix's changing mode, and is not given to the map
+    jump_close_m: float = 0.5
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
@@ -182,6 +186,7 @@ class MapBiasConfig:
         check_range("jump_window", self.jump_window, ge=2)
         check_range("jump_min_m", self.jump_min_m, gt=0)
         check_range("jump_sigma_m", self.jump_sigma_m, gt=0)
+        check_range("jump_close_m", self.jump_close_m, gt=0)
 
 
 @dataclass

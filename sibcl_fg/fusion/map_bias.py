@@ -5,7 +5,8 @@ With ``N(k) = M(k)^-1`` as a ``gtsam.Pose2`` variable (yaw pinned), the fix is t
 ``gtsam.BetweenFactorPose2(N(k), X(k), fix)``: the same residual as the plain fix prior when
 the offset is zero. The offsets follow a Gaussian random walk along the drive: slow (a few mm
 per metre) everywhere but at the jumps found in (fix - dead reckoning) (:func:`find_jumps`:
-the edges of a misregistered region of the map), where a step may be metres; each stretch
+the edges of a misregistered region of the map, kept only where a step is taken back later:
+a region is closed), where a step may be metres; each stretch
 between jumps is held at zero by a heavy-tailed prior (the map is right in general). Choosing the
 jumps first keeps the graph Gaussian (no heavy-tailed walk with its local minima), and the
 smoother starts from the offsets those jumps give.
@@ -13,11 +14,15 @@ smoother starts from the offsets those jumps give.
 
 from __future__ import annotations
 
+import logging
+
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, X
 
 from .config import MapBiasConfig
+
+log = logging.getLogger(__name__)
 
 PINNED_YAW_SIGMA_RAD = 1e-5
 """The offset has no rotation: its yaw is held at zero by this sigma."""
@@ -79,7 +84,9 @@ def find_jumps(
     before it is the step there, less the mean of the steps one window before and after (a
     drift's slope). Steps longer than ``jump_min_m`` that are the largest within 1.5 windows
     (a jump leaves half-size echoes one window away) are the jumps, each at the middle of its
-    plateau.
+    plateau. A jump must also part two stretches whose levels (medians, :func:`plateau_levels`)
+    differ by ``jump_min_m``, and only the jumps of closed regions are kept
+    (:func:`closed_regions`).
     """
     idx = np.flatnonzero(valid)
     w = cfg.jump_window
@@ -101,7 +108,65 @@ def find_jumps(
         if all(abs(centre - j) > 1.5 * w for j in found):
             found.append(centre)
     found.sort()
-    return idx[found], step[found]
+    # a step between two windows must also part two plateaus: the level of a stretch between
+    # jumps (its median) differs by jump_min_m from its neighbours', else the jump is noise
+    # or a few frames' wrong fixes (the weakest goes first, the levels are taken again)
+    while found:
+        levels = plateau_levels(r, found, w // 2)
+        rise = np.hypot(*np.diff(levels, axis=0).T)
+        if rise.min() >= cfg.jump_min_m:
+            break
+        log.debug("map bias: the step at frame %d parts no plateaus (%.2f m)",
+                  idx[found[int(np.argmin(rise))]], rise.min())  # fmt: skip
+        del found[int(np.argmin(rise))]
+    if not found:
+        return np.zeros(0, dtype=int), np.zeros((0, 2))
+    # closed by the steps next to the jumps (a drift's slope taken out) or by the stretches'
+    # levels (a region's edge smeared over more frames than the margin spoils the first)
+    closed = closed_regions(step[found], cfg.jump_close_m)
+    closed |= closed_regions(np.diff(levels, axis=0), cfg.jump_close_m)
+    if not closed.all():
+        log.info("map bias: steps at frames %s are not closed by a step back; taken for the "
+                 "odometry or a fix changing mode, not the map", idx[found][~closed].tolist())
+    kept = np.asarray(found, dtype=int)[closed]
+    return idx[kept], step[kept]
+
+
+def plateau_levels(r: np.ndarray, cuts: list[int], margin: int) -> np.ndarray:
+    """The median (S, 2) of r (M, 2) over each stretch between the ``cuts`` (sorted positions
+    in r), ``margin`` samples either side of a cut left out (a jump is smeared over a few
+    frames: the search sees a region's edge before the vehicle reaches it)."""
+    edges = [0, *cuts, len(r)]
+    levels = []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        lo = a + margin if a > 0 else a
+        hi = b - margin if b < len(r) else b
+        levels.append(np.median(r[lo:hi] if hi - lo >= 3 else r[a:b], 0))
+    return np.asarray(levels)
+
+
+def closed_regions(steps: np.ndarray, close_m: float) -> np.ndarray:
+    """Which of the jumps (J, 2), in drive order, bound a closed region (J,) bool.
+
+    A misregistered region of the map shifts the fixes on entering it and shifts them back on
+    leaving: a run of consecutive jumps whose steps sum to within ``close_m`` of zero. A step
+    that nothing takes back is something else: dead reckoning that jumped (an odometry
+    glitch stays in it for the rest of the drive) or fixes that locked onto another mode of
+    the search (a wrong start). The earliest closing run from each jump is taken.
+    """
+    steps = np.reshape(steps, (-1, 2))
+    keep = np.zeros(len(steps), bool)
+    i = 0
+    while i < len(steps):
+        total = np.cumsum(steps[i:], 0)
+        back = np.flatnonzero(np.hypot(total[1:, 0], total[1:, 1]) <= close_m)
+        if len(back):
+            j = i + 1 + int(back[0])
+            keep[i : j + 1] = True
+            i = j + 1
+        else:
+            i += 1
+    return keep
 
 
 def jump_offsets(n: int, frames: np.ndarray, steps: np.ndarray) -> np.ndarray:

@@ -428,7 +428,8 @@ class SequentialLocalizer:
         # the window's first frame: frame 0's coarse prior, or a later frame's online estimate
         # held no tighter than that prior (the window must be free to move it)
         start = recs[0].prior if j0 == 0 else recs[0].est
-        res = self._solve(recs, s.deltas[j0 : n - 1], s.dts[j0 : n - 1], start, "last", j0)
+        res = self._solve(recs, s.deltas[j0 : n - 1], s.dts[j0 : n - 1], start, "last", j0,
+                          map_bias=False)  # fmt: skip
         pose, cov = res.poses[-1], res.covs[-1]
         est, est_cov = self.smoother.estimate()
         if not (np.isfinite(pose).all() and np.isfinite(cov).all()):
@@ -466,18 +467,25 @@ class SequentialLocalizer:
     def _solve(self, records: list[FrameRecord], deltas: list[np.ndarray | None],
                dts: list[float], start: np.ndarray,
                compute_covariance: bool | Literal["last"] = True,
-               first: int = 0) -> Any:  # fmt: skip
+               first: int = 0, map_bias: bool = True) -> Any:  # fmt: skip
         """:func:`solve_batch` of ``records`` (with the odometry steps and their durations
         between them; ``first``: the drive's index of the first record) from the coarse prior
         ``start`` of the first: every fix the online pass weighed, gated ones too (the batch
         judges them afresh: robust kernels, two starts, the referee, the fallback; the online
-        gate's choices do not bind it), and the anchors."""
+        gate's choices do not bind it), and the anchors. ``map_bias`` False: without the map
+        offsets even when ``fusion.map_bias.enabled`` (the causal batch that may restart the
+        online pass: the online estimate is in the map's frame, as its fixes)."""
         d = np.stack([np.full(3, np.nan) if x is None else x for x in deltas]).reshape(-1, 3)
         use = np.array([r.status in WEIGHED_STATUSES for r in records])
         fix, fix_cov, alternatives = candidates(records)
         anchor = stack(records, "anchor")
         anchors = (anchor, stack(records, "anchor_cov")) if np.isfinite(anchor).any() else None
-        return solve_batch(self.run_cfg.fusion, start, self.prior_cov0, d, np.asarray(dts),
+        fusion = self.run_cfg.fusion
+        if not map_bias and fusion.map_bias.enabled:
+            fusion = dataclasses.replace(
+                fusion, map_bias=dataclasses.replace(fusion.map_bias, enabled=False)
+            )
+        return solve_batch(fusion, start, self.prior_cov0, d, np.asarray(dts),
                            fix, fix_cov, use, initial=stack(records, "est"),
                            compute_covariance=compute_covariance,
                            alternatives=alternatives, anchors=anchors,

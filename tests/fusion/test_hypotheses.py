@@ -231,6 +231,60 @@ def test_jumps_are_found_on_drift_and_noise():
     np.testing.assert_allclose(steps, [[1.5, -1.5], [-1.5, 1.5]], atol=0.4)
 
 
+@pytest.mark.parametrize(
+    "steps, closed",
+    [([[2.0, 0.0], [-2.0, 0.1]], [True, True]),  # a region: in and out
+     ([[2.0, 0.0]], [False]),  # a step nothing takes back
+     ([[-0.8, 0.0], [-2.8, 0.2]], [False, False]),  # the rural wrong start's two steps
+     ([[1.5, 0.0], [2.0, 0.0], [-3.4, 0.0]], [True, True, True]),  # a region in a region
+     ([[3.0, 0.0], [1.5, 1.5], [-1.4, -1.6]], [False, True, True])],  # a glitch, then a region
+)  # fmt: skip
+def test_closed_regions(steps, closed):
+    from sibcl_fg.fusion.map_bias import closed_regions
+
+    assert closed_regions(np.array(steps), 0.5).tolist() == closed
+
+
+def _glitch_and_wrong_start(seed: int):
+    """A right map with the two things that step fix minus dead reckoning without a map edge:
+    the odometry over-measures one step by 1.5 m (frame 400; dead reckoning stays off for the
+    rest of the drive) and the first 80 fixes lock onto a mode 3.5 m along the road."""
+    T_gt, odom, fix, cov, _ = _shifted_region(seed, None)
+    odom[399, 0] += 1.5
+    yaw = T_gt[:80, 2]
+    fix[:80, :2] += 3.5 * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    return T_gt, odom, fix, cov
+
+
+def test_map_bias_leaves_steps_that_are_not_a_region_to_the_fixes():
+    """Neither an odometry glitch nor a wrong start is a region of the map (nothing takes the
+    step back): the map bias keeps no jump and gives what the batch without it gives; a
+    jump accepted there would hold the wrong start's fixes as the right map and shift the
+    rest of the drive."""
+    from sibcl_fg.fusion.batch import fix_aligned_start
+    from sibcl_fg.fusion.config import MapBiasConfig
+    from sibcl_fg.fusion.map_bias import find_jumps
+
+    T_gt, odom, fix, cov = _glitch_and_wrong_start(4)
+    n = len(T_gt)
+    dead = dead_reckon(T_gt[0], odom)
+    ref = fix_aligned_start(dead, fix, np.ones(n, bool))
+    cfg = MapBiasConfig(enabled=True)
+    frames, _ = find_jumps(cfg, fix[:, :2], ref[:, :2], np.ones(n, bool))
+    assert len(frames) == 0
+    # the steps are there: any two close when nothing needs to come back (the wrong start's
+    # end at frame 80 among them; the glitch is left alone, an odd one out)
+    loose = MapBiasConfig(enabled=True, jump_close_m=100.0)
+    frames, _ = find_jumps(loose, fix[:, :2], ref[:, :2], np.ones(n, bool))
+    assert len(frames) == 2 and np.abs(frames - 80).min() <= 4
+    args = (T_gt[0], BOX_PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    plain = position_errors_m(solve_batch(FusionConfig(), *args).poses, T_gt)
+    on = from_dict(FusionConfig, {"map_bias": {"enabled": True}})
+    biased = position_errors_m(solve_batch(on, *args).poses, T_gt)
+    assert np.median(biased) < max(1.1 * np.median(plain), np.median(plain) + 0.02)
+    assert np.median(biased[80:]) < 0.3
+
+
 def test_batch_recovers_from_an_online_start_locked_onto_wrong_fixes():
     """The suburb failure: the prior and the first 40 fixes agree on a place 6 m off and the
     online pass locked onto it (its estimate is the batch's start); the right fixes that
