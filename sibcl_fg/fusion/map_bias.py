@@ -126,8 +126,11 @@ def find_jumps(
     closed = closed_regions(step[found], cfg.jump_close_m)
     closed |= closed_regions(np.diff(levels, axis=0), cfg.jump_close_m)
     if not closed.all():
-        log.info("map bias: steps at frames %s are not closed by a step back; taken for the "
-                 "odometry or a fix changing mode, not the map", idx[found][~closed].tolist())
+        log.info(
+            "map bias: steps at frames %s are not closed by a step back; taken for the "
+            "odometry or a fix changing mode, not the map",
+            idx[found][~closed].tolist(),
+        )
     kept = np.asarray(found, dtype=int)[closed]
     return idx[kept], step[kept]
 
