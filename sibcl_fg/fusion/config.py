@@ -160,9 +160,11 @@ class MapBiasConfig:
     """An offset between the satellite map and the world, estimated by the batch smoother: one
     2-D offset per frame, a slow random walk along the drive that may jump where the fixes
     jump against the odometry, so that a locally misregistered region of the map is absorbed
-    as a jump in and a jump out instead of dragging the trajectory."""
+    as a jump in and a jump out instead of dragging the trajectory. On by default: where no
+    closed region is found the batch is the plain one (the six validation drives: the same
+    result to the millimetre)."""
 
-    enabled: bool = False
+    enabled: bool = True
     # m, each stretch between jumps is held at zero offset by a Cauchy prior of this sigma
     # (on its middle frame): firm where the map is right, nearly free in a shifted region
     prior_sigma_m: float = 0.1
@@ -177,6 +179,9 @@ class MapBiasConfig:
     # zero: the map shifts back on leaving it; a step nothing takes back is the odometry's
     # or a fix's changing mode, and is not given to the map
     jump_close_m: float = 0.5
+    # m, a misregistered map is off by a few metres: a longer step is a repeated block the
+    # search aliased (the hypotheses choose there), never given to the map
+    jump_max_m: float = 5.0
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
@@ -187,6 +192,7 @@ class MapBiasConfig:
         check_range("jump_min_m", self.jump_min_m, gt=0)
         check_range("jump_sigma_m", self.jump_sigma_m, gt=0)
         check_range("jump_close_m", self.jump_close_m, gt=0)
+        check_range("jump_max_m", self.jump_max_m, gt=self.jump_min_m)
 
 
 @dataclass

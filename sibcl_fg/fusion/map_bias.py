@@ -84,9 +84,9 @@ def find_jumps(
     before it is the step there, less the mean of the steps one window before and after (a
     drift's slope). Steps longer than ``jump_min_m`` that are the largest within 1.5 windows
     (a jump leaves half-size echoes one window away) are the jumps, each at the middle of its
-    plateau. A jump must also part two stretches whose levels (medians, :func:`plateau_levels`)
-    differ by ``jump_min_m``, and only the jumps of closed regions are kept
-    (:func:`closed_regions`).
+    plateau; steps over ``jump_max_m`` are left out. A jump must also part two stretches whose
+    levels (medians, :func:`plateau_levels`) differ by ``jump_min_m``, and only the jumps of
+    closed regions are kept (:func:`closed_regions`).
     """
     idx = np.flatnonzero(valid)
     w = cfg.jump_window
@@ -108,6 +108,15 @@ def find_jumps(
         if all(abs(centre - j) > 1.5 * w for j in found):
             found.append(centre)
     found.sort()
+    big = [i for i in found if size[i] > cfg.jump_max_m]
+    if big:
+        log.info(
+            "map bias: steps at frames %s are over %.1f m: repeated structure (the "
+            "hypotheses' business), not the map",
+            idx[big].tolist(),
+            cfg.jump_max_m,
+        )
+        found = [i for i in found if size[i] <= cfg.jump_max_m]
     # a step between two windows must also part two plateaus: the level of a stretch between
     # jumps (its median) differs by jump_min_m from its neighbours', else the jump is noise
     # or a few frames' wrong fixes (the weakest goes first, the levels are taken again)

@@ -152,7 +152,8 @@ def test_fallback_to_odometry_when_fixes_disagree():
 @pytest.mark.parametrize(
     "section, key, value",
     [("hypotheses", "max_rounds", -1), ("hypotheses", "relocalize_radius_m", 0.0),
-     ("fallback", "min_inlier_fraction", 1.5), ("fallback", "inlier_chi2", -1.0)],
+     ("fallback", "min_inlier_fraction", 1.5), ("fallback", "inlier_chi2", -1.0),
+     ("map_bias", "jump_close_m", 0.0), ("map_bias", "jump_max_m", 0.5)],
 )  # fmt: skip
 def test_bad_settings_name_their_key(section, key, value):
     with pytest.raises(ConfigError, match=f"{section}.{key}"):
@@ -178,8 +179,8 @@ def test_map_bias_absorbs_a_shifted_region(shift_m):
     T_gt, odom, fix, cov, region = _shifted_region(3, shift_m)
     n = len(T_gt)
     args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
-    plain = solve_batch(FusionConfig(), *args)
-    biased = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": True}}), *args)
+    plain = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": False}}), *args)
+    biased = solve_batch(FusionConfig(), *args)  # map bias on by default
     err0 = position_errors_m(plain.poses, T_gt)
     err = position_errors_m(biased.poses, T_gt)
     assert plain.map_offset is None and np.median(err0[region]) > 1.5  # dragged by the map
@@ -206,11 +207,12 @@ def test_map_bias_costs_little_on_a_right_map():
     T_gt, odom, fix, cov, _ = _shifted_region(8, None)
     n = len(T_gt)
     args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
-    err0 = position_errors_m(solve_batch(FusionConfig(), *args).poses, T_gt)
+    off = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": False}}), *args)
     res = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": True}}), *args)
-    err = position_errors_m(res.poses, T_gt)
-    assert np.median(err) < max(1.5 * np.median(err0), 0.15)
-    assert np.abs(res.map_offset).max() < 0.5
+    # no closed region on a right map: the plain batch, to the bit, offsets all zero
+    assert off.map_offset is None and not np.abs(res.map_offset).any()
+    np.testing.assert_array_equal(res.poses, off.poses)
+    assert np.median(position_errors_m(res.poses, T_gt)) < 0.15
 
 
 def test_jumps_are_found_on_drift_and_noise():
@@ -278,7 +280,8 @@ def test_map_bias_leaves_steps_that_are_not_a_region_to_the_fixes():
     frames, _ = find_jumps(loose, fix[:, :2], ref[:, :2], np.ones(n, bool))
     assert len(frames) == 2 and np.abs(frames - 80).min() <= 4
     args = (T_gt[0], BOX_PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
-    plain = position_errors_m(solve_batch(FusionConfig(), *args).poses, T_gt)
+    off = from_dict(FusionConfig, {"map_bias": {"enabled": False}})
+    plain = position_errors_m(solve_batch(off, *args).poses, T_gt)
     on = from_dict(FusionConfig, {"map_bias": {"enabled": True}})
     biased = position_errors_m(solve_batch(on, *args).poses, T_gt)
     assert np.median(biased) < max(1.1 * np.median(plain), np.median(plain) + 0.02)
