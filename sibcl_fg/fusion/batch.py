@@ -293,8 +293,9 @@ def _prepare(
         # start: an online pass that followed the shifted fixes hides every jump
         ref = fix_aligned_start(dead, fix_first, valid.any(1))
         ref = dead if ref is None else ref
+        travelled_m = np.concatenate([[0.0], np.cumsum(step_m)])
         jumps, steps = map_bias.find_jumps(cfg.map_bias, fix_first[:, :2], ref[:, :2],
-                                           valid.any(1))  # fmt: skip
+                                           valid.any(1), travelled_m)  # fmt: skip
         # no jump, no offsets: the graph without them (a walk held at zero changes nothing
         # but the batch's warm start)
         offset0 = map_bias.jump_offsets(n, jumps, steps) if len(jumps) else None

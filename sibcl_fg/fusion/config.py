@@ -179,6 +179,7 @@ class MapBiasConfig:
     # zero: the map shifts back on leaving it; a step nothing takes back is the odometry's
     # or a fix's changing mode, and is not given to the map
     jump_close_m: float = 0.5
+    jump_close_per_m: float = 0.005  # m per m driven between the jumps: dead reckoning's drift
     # m, a misregistered map is off by a few metres: a longer step is a repeated block the
     # search aliased (the hypotheses choose there), never given to the map
     jump_max_m: float = 5.0
@@ -192,6 +193,7 @@ class MapBiasConfig:
         check_range("jump_min_m", self.jump_min_m, gt=0)
         check_range("jump_sigma_m", self.jump_sigma_m, gt=0)
         check_range("jump_close_m", self.jump_close_m, gt=0)
+        check_range("jump_close_per_m", self.jump_close_per_m, ge=0, le=0.1)
         check_range("jump_max_m", self.jump_max_m, gt=self.jump_min_m)
 
 

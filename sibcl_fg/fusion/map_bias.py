@@ -75,9 +75,15 @@ def read_offsets(values: gtsam.Values, n: int) -> np.ndarray:
 
 
 def find_jumps(
-    cfg: MapBiasConfig, fix_en_m: np.ndarray, reckoned_en_m: np.ndarray, valid: np.ndarray
+    cfg: MapBiasConfig,
+    fix_en_m: np.ndarray,
+    reckoned_en_m: np.ndarray,
+    valid: np.ndarray,
+    travelled_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Jumps of r = fix - dead reckoning: frames (J,) and their steps (J, 2) (east, north, m).
+    """Jumps of r = fix - dead reckoning: frames (J,) and their steps (J, 2) (east, north, m);
+    ``travelled_m`` (N,): the distance driven up to each frame (the drift allowed in a
+    region's closure; None: none).
 
     Drift makes r vary slowly; a misregistered region makes it step. At every valid frame the
     median of r over the ``jump_window`` valid frames after it minus the median over those
@@ -132,8 +138,10 @@ def find_jumps(
         return np.zeros(0, dtype=int), np.zeros((0, 2))
     # closed by the steps next to the jumps (a drift's slope taken out) or by the stretches'
     # levels (a region's edge smeared over more frames than the margin spoils the first)
-    closed = closed_regions(step[found], cfg.jump_close_m)
-    closed |= closed_regions(np.diff(levels, axis=0), cfg.jump_close_m)
+    at_m = np.zeros(len(found)) if travelled_m is None else np.asarray(travelled_m)[idx[found]]
+    tol = (cfg.jump_close_m, cfg.jump_close_per_m)
+    closed = closed_regions(step[found], *tol, at_m)
+    closed |= closed_regions(np.diff(levels, axis=0), *tol, at_m)
     if not closed.all():
         log.info(
             "map bias: steps at frames %s are not closed by a step back; taken for the "
@@ -157,21 +165,30 @@ def plateau_levels(r: np.ndarray, cuts: list[int], margin: int) -> np.ndarray:
     return np.asarray(levels)
 
 
-def closed_regions(steps: np.ndarray, close_m: float) -> np.ndarray:
+def closed_regions(
+    steps: np.ndarray,
+    close_m: float,
+    close_per_m: float = 0.0,
+    at_m: np.ndarray | None = None,
+) -> np.ndarray:
     """Which of the jumps (J, 2), in drive order, bound a closed region (J,) bool.
 
     A misregistered region of the map shifts the fixes on entering it and shifts them back on
-    leaving: a run of consecutive jumps whose steps sum to within ``close_m`` of zero. A step
+    leaving: a run of consecutive jumps whose steps sum to within ``close_m`` of zero, plus
+    ``close_per_m`` of the distance driven between its first and last jump (``at_m`` (J,), m:
+    where each jump is; dead reckoning drifts meanwhile). A step
     that nothing takes back is something else: dead reckoning that jumped (an odometry
     glitch stays in it for the rest of the drive) or fixes that locked onto another mode of
     the search (a wrong start). The earliest closing run from each jump is taken.
     """
     steps = np.reshape(steps, (-1, 2))
+    at_m = np.zeros(len(steps)) if at_m is None else np.asarray(at_m, dtype=float)
     keep = np.zeros(len(steps), bool)
     i = 0
     while i < len(steps):
         total = np.cumsum(steps[i:], 0)
-        back = np.flatnonzero(np.hypot(total[1:, 0], total[1:, 1]) <= close_m)
+        tol = close_m + close_per_m * (at_m[i + 1 :] - at_m[i])
+        back = np.flatnonzero(np.hypot(total[1:, 0], total[1:, 1]) <= tol)
         if len(back):
             j = i + 1 + int(back[0])
             keep[i : j + 1] = True

@@ -247,6 +247,17 @@ def test_closed_regions(steps, closed):
     assert closed_regions(np.array(steps), 0.5).tolist() == closed
 
 
+def test_a_region_closes_within_the_drift_of_its_length():
+    """The levels before and after a region differ by what dead reckoning drifted while the
+    drive crossed it (the validation downtown 212: 1.1 m over 168 m)."""
+    from sibcl_fg.fusion.map_bias import closed_regions
+
+    steps = np.array([[0.3, 2.1], [-1.4, -2.4]])  # sum 1.14 m
+    assert not closed_regions(steps, 0.5).any()
+    assert closed_regions(steps, 0.5, 0.005, np.array([20.0, 188.0])).all()  # 0.5 + 0.84 m
+    assert not closed_regions(steps, 0.5, 0.005, np.array([20.0, 50.0])).any()  # 0.65 m
+
+
 def _glitch_and_wrong_start(seed: int):
     """A right map with the two things that step fix minus dead reckoning without a map edge:
     the odometry over-measures one step by 1.5 m (frame 400; dead reckoning stays off for the
