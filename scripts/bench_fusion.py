@@ -3,6 +3,7 @@
     python scripts/bench_fusion.py [--quick] [--seed 0] [--sequences 00,01,02,03,04,05]
         [--kitti-dir ../shared/data/kitti_odometry_poses] [--fix-errors per_frame.csv ...]
         [--sigma-lat 1.5] [--sigma-lon 1.5] [--sigma-yaw 3] [--outlier-frac 0.1] [--out FILE]
+        [FusionConfig key=value ...]
 
 1. Speed: the online back end (OnlineSmoother: predict + correct + estimate per frame) in ms
    per frame over a 2000-frame simulated drive (goal <= 5 ms), and batch smoothing
@@ -42,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sibcl_fg.config import ConfigError, from_dict, parse_overrides
 from sibcl_fg.eval.trajectory import distance_travelled, drift_line
 from sibcl_fg.fusion import (
     FusionConfig,
@@ -358,9 +360,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma-yaw", type=float, default=3.0, help="deg, yaw fix sigma")
     ap.add_argument("--outlier-frac", type=float, default=0.1, help="fraction of 5-30 m errors")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument(
+        "overrides", nargs="*", help="FusionConfig key=value (e.g. map_bias.enabled=false)"
+    )
     args = ap.parse_args(argv)
 
-    cfg = FusionConfig()
+    try:
+        fusion = parse_overrides(args.overrides)
+        cfg = from_dict(FusionConfig, fusion)
+    except ConfigError as err:
+        raise SystemExit(f"bench_fusion: {err}") from None
     fix_model = FixErrorModel(
         sigma_lat_m=args.sigma_lat,
         sigma_lon_m=args.sigma_lon,
@@ -413,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(sequence_row(cfg, seq, T_gt, rng, fix_model, table))
             if not scenarios:
                 # the scenarios draw Gaussian fixes with honest covariances: no fitted scale
-                scfg = FusionConfig()
+                scfg = from_dict(FusionConfig, fusion)
                 srng = np.random.default_rng([args.seed, int(seq), 1])
                 scenarios = {
                     "sequence": seq,
