@@ -175,6 +175,9 @@ class MapBiasConfig:
     jump_window: int = 20  # frames
     jump_min_m: float = 1.0  # m
     jump_sigma_m: float = 3.0  # m, the sigma of the walk's step at a jump
+    # a step must also exceed this many sigmas of its own noise (from the fixes' scatter):
+    # fixes of metres' noise find no region in chance steps
+    jump_z: float = 4.0
     # m, a run of jumps is a region of the map (kept) when its steps sum to within this of
     # zero: the map shifts back on leaving it; a step nothing takes back is the odometry's
     # or a fix's changing mode, and is not given to the map
@@ -193,6 +196,7 @@ class MapBiasConfig:
         check_range("jump_min_m", self.jump_min_m, gt=0)
         check_range("jump_sigma_m", self.jump_sigma_m, gt=0)
         check_range("jump_close_m", self.jump_close_m, gt=0)
+        check_range("jump_z", self.jump_z, ge=0)
         check_range("jump_close_per_m", self.jump_close_per_m, ge=0, le=0.1)
         check_range("jump_max_m", self.jump_max_m, gt=self.jump_min_m)
 

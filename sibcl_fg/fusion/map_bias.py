@@ -88,7 +88,8 @@ def find_jumps(
     Drift makes r vary slowly; a misregistered region makes it step. At every valid frame the
     median of r over the ``jump_window`` valid frames after it minus the median over those
     before it is the step there, less the mean of the steps one window before and after (a
-    drift's slope). Steps longer than ``jump_min_m`` that are the largest within 1.5 windows
+    drift's slope). Steps longer than ``jump_min_m`` and ``jump_z`` times their noise
+    (:func:`step_sigma_m`: noisy fixes hide a map's metres) that are the largest within 1.5 windows
     (a jump leaves half-size echoes one window away) are the jumps, each at the middle of its
     plateau; steps over ``jump_max_m`` are left out. A jump must also part two stretches whose
     levels (medians, :func:`plateau_levels`) differ by ``jump_min_m``, and only the jumps of
@@ -105,9 +106,10 @@ def find_jumps(
     step = np.zeros_like(diff)
     step[w:-w] = diff[w:-w] - 0.5 * (diff[: -2 * w] + diff[2 * w :])
     size = np.hypot(step[:, 0], step[:, 1])
+    min_m = max(cfg.jump_min_m, cfg.jump_z * step_sigma_m(r, w))
     found: list[int] = []
     for i in np.argsort(-size):
-        if size[i] < cfg.jump_min_m:
+        if size[i] < min_m:
             break
         near = np.arange(max(i - w // 2, 0), min(i + w // 2 + 1, len(size)))
         centre = int(round(near[size[near] >= 0.9 * size[i]].mean()))
@@ -150,6 +152,19 @@ def find_jumps(
         )
     kept = np.asarray(found, dtype=int)[closed]
     return idx[kept], step[kept]
+
+
+def step_sigma_m(r: np.ndarray, w: int) -> float:
+    """The noise (m, per axis) of a step measured in r (M, 2) with windows of ``w`` frames: the
+    fixes' scatter from the frame-to-frame differences (robust: 1.4826 MAD / sqrt 2), through a
+    window's median (1.2533 / sqrt w), a difference of two and the drift's correction
+    (sqrt 3 over both)."""
+    d = np.diff(r, axis=0)
+    if len(d) < 2:
+        return 0.0
+    mad = np.median(np.abs(d - np.median(d, 0)), 0)
+    sigma_r = 1.4826 * float(np.sqrt(np.mean(mad**2))) / np.sqrt(2.0)
+    return 1.2533 * sigma_r * float(np.sqrt(3.0 / w))
 
 
 def plateau_levels(r: np.ndarray, cuts: list[int], margin: int) -> np.ndarray:

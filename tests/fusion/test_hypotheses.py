@@ -299,6 +299,26 @@ def test_map_bias_leaves_steps_that_are_not_a_region_to_the_fixes():
     assert np.median(biased[80:]) < 0.3
 
 
+def test_map_bias_finds_no_region_in_noisy_fixes():
+    """Fixes of 1.5 m noise and 10 % gross outliers on a 1500-frame drive (the KITTI fusion
+    benchmark's model): chance steps of 1-2 m between window medians are everywhere and the
+    drift allowance of a long drive would close them into regions; steps must exceed their
+    noise, so none is kept and the batch is the plain one."""
+    rng = np.random.default_rng(11)
+    n = 1500
+    T_gt = curvy_path(n, DT_S, speed_mps=8.0, seed=11)
+    odom = drift_odometry(T_gt, OdomDriftModel(scale_error=0.005, yaw_bias_deg_per_m=0.002), rng)
+    fix, cov, _ = draw_fixes(T_gt, FixErrorModel(1.5, 1.5, 3.0, outlier_frac=0.1), rng)
+    args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    off = solve_batch(from_dict(FusionConfig, {"map_bias": {"enabled": False}}), *args)
+    on = solve_batch(FusionConfig(), *args)
+    assert not np.abs(on.map_offset).any()
+    np.testing.assert_array_equal(on.poses, off.poses)
+    # the noise floor is what holds them back: without it the same fixes make regions
+    bare = from_dict(FusionConfig, {"map_bias": {"jump_z": 0.0}})
+    assert np.abs(solve_batch(bare, *args).map_offset).max() > 0.5
+
+
 def test_batch_recovers_from_an_online_start_locked_onto_wrong_fixes():
     """The suburb failure: the prior and the first 40 fixes agree on a place 6 m off and the
     online pass locked onto it (its estimate is the batch's start); the right fixes that
