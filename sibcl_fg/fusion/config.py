@@ -183,6 +183,8 @@ class MapBiasConfig:
     # or a fix's changing mode, and is not given to the map
     jump_close_m: float = 0.5
     jump_close_per_m: float = 0.005  # m per m driven between the jumps: dead reckoning's drift
+    jump_close_max_m: float = 1.5  # m, the closure's tolerance at most
+    region_max_m: float = 500.0  # m driven, the longest region (a misregistration is local)
     # m, a misregistered map is off by a few metres: a longer step is a repeated block the
     # search aliased (the hypotheses choose there), never given to the map
     jump_max_m: float = 5.0
@@ -198,6 +200,8 @@ class MapBiasConfig:
         check_range("jump_close_m", self.jump_close_m, gt=0)
         check_range("jump_z", self.jump_z, ge=0)
         check_range("jump_close_per_m", self.jump_close_per_m, ge=0, le=0.1)
+        check_range("jump_close_max_m", self.jump_close_max_m, ge=self.jump_close_m)
+        check_range("region_max_m", self.region_max_m, gt=0)
         check_range("jump_max_m", self.jump_max_m, gt=self.jump_min_m)
 
 

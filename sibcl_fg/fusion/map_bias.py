@@ -141,9 +141,9 @@ def find_jumps(
     # closed by the steps next to the jumps (a drift's slope taken out) or by the stretches'
     # levels (a region's edge smeared over more frames than the margin spoils the first)
     at_m = np.zeros(len(found)) if travelled_m is None else np.asarray(travelled_m)[idx[found]]
-    tol = (cfg.jump_close_m, cfg.jump_close_per_m)
-    closed = closed_regions(step[found], *tol, at_m)
-    closed |= closed_regions(np.diff(levels, axis=0), *tol, at_m)
+    tol = (cfg.jump_close_m, cfg.jump_close_per_m, at_m, cfg.jump_close_max_m, cfg.region_max_m)
+    closed = closed_regions(step[found], *tol)
+    closed |= closed_regions(np.diff(levels, axis=0), *tol)
     if not closed.all():
         log.info(
             "map bias: steps at frames %s are not closed by a step back; taken for the "
@@ -185,13 +185,16 @@ def closed_regions(
     close_m: float,
     close_per_m: float = 0.0,
     at_m: np.ndarray | None = None,
+    close_max_m: float = np.inf,
+    region_max_m: float = np.inf,
 ) -> np.ndarray:
     """Which of the jumps (J, 2), in drive order, bound a closed region (J,) bool.
 
     A misregistered region of the map shifts the fixes on entering it and shifts them back on
     leaving: a run of consecutive jumps whose steps sum to within ``close_m`` of zero, plus
     ``close_per_m`` of the distance driven between its first and last jump (``at_m`` (J,), m:
-    where each jump is; dead reckoning drifts meanwhile). A step
+    where each jump is; dead reckoning drifts meanwhile), at most ``close_max_m``, the run no
+    longer than ``region_max_m`` (a region is local). A step
     that nothing takes back is something else: dead reckoning that jumped (an odometry
     glitch stays in it for the rest of the drive) or fixes that locked onto another mode of
     the search (a wrong start). The earliest closing run from each jump is taken.
@@ -202,8 +205,10 @@ def closed_regions(
     i = 0
     while i < len(steps):
         total = np.cumsum(steps[i:], 0)
-        tol = close_m + close_per_m * (at_m[i + 1 :] - at_m[i])
-        back = np.flatnonzero(np.hypot(total[1:, 0], total[1:, 1]) <= tol)
+        span_m = at_m[i + 1 :] - at_m[i]
+        tol = np.minimum(close_m + close_per_m * span_m, close_max_m)
+        back = np.flatnonzero((np.hypot(total[1:, 0], total[1:, 1]) <= tol)
+                              & (span_m <= region_max_m))  # fmt: skip
         if len(back):
             j = i + 1 + int(back[0])
             keep[i : j + 1] = True

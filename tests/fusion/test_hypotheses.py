@@ -287,7 +287,7 @@ def test_map_bias_leaves_steps_that_are_not_a_region_to_the_fixes():
     assert len(frames) == 0
     # the steps are there: any two close when nothing needs to come back (the wrong start's
     # end at frame 80 among them; the glitch is left alone, an odd one out)
-    loose = MapBiasConfig(enabled=True, jump_close_m=100.0)
+    loose = MapBiasConfig(enabled=True, jump_close_m=100.0, jump_close_max_m=100.0)
     frames, _ = find_jumps(loose, fix[:, :2], ref[:, :2], np.ones(n, bool))
     assert len(frames) == 2 and np.abs(frames - 80).min() <= 4
     args = (T_gt[0], BOX_PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
@@ -314,8 +314,10 @@ def test_map_bias_finds_no_region_in_noisy_fixes():
     on = solve_batch(FusionConfig(), *args)
     assert not np.abs(on.map_offset).any()
     np.testing.assert_array_equal(on.poses, off.poses)
-    # the noise floor is what holds them back: without it the same fixes make regions
-    bare = from_dict(FusionConfig, {"map_bias": {"jump_z": 0.0}})
+    # the noise floor and the closure's caps hold them back: without them the same fixes
+    # make regions
+    bare = from_dict(FusionConfig, {"map_bias": {"jump_z": 0.0, "jump_close_max_m": 100.0,
+                                                 "region_max_m": 1e4}})  # fmt: skip
     assert np.abs(solve_batch(bare, *args).map_offset).max() > 0.5
 
 
