@@ -177,7 +177,7 @@ class MapBiasConfig:
     jump_sigma_m: float = 3.0  # m, the sigma of the walk's step at a jump
     # a step must also exceed this many sigmas of its own noise (from the fixes' scatter):
     # fixes of metres' noise find no region in chance steps
-    jump_z: float = 4.0
+    jump_z: float = 5.0
     # m, a run of jumps is a region of the map (kept) when its steps sum to within this of
     # zero: the map shifts back on leaving it; a step nothing takes back is the odometry's
     # or a fix's changing mode, and is not given to the map
