@@ -46,10 +46,16 @@ def bias_factors(
     anchor = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Cauchy.Create(1.0), _sigmas(cfg.prior_sigma_m)
     )
+    # the first and the last stretch lie outside every region (a kept jump is a closed
+    # region's, entered and left within the drive): held at zero firmly, or the odometry's
+    # error across a region leaks into the offset after it
+    firm = _sigmas(cfg.prior_sigma_m)
+    spans = [(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
     factors: list[gtsam.NonlinearFactor] = [
-        gtsam.PriorFactorPose2(B(int((a + b) // 2)), gtsam.Pose2(), anchor)
-        for a, b in zip(edges[:-1], edges[1:], strict=True)
-        if b > a
+        gtsam.PriorFactorPose2(
+            B(int((a + b) // 2)), gtsam.Pose2(), firm if i in (0, len(spans) - 1) else anchor
+        )
+        for i, (a, b) in enumerate(spans)
     ]
     sigma = cfg.walk_sigma_m_per_sqrt_m * np.sqrt(np.maximum(step_m, 1e-3))
     sigma[np.asarray(jumps, dtype=int) - 1] = cfg.jump_sigma_m
@@ -224,3 +230,16 @@ def jump_offsets(n: int, frames: np.ndarray, steps: np.ndarray) -> np.ndarray:
     for k, s in zip(frames, steps, strict=True):
         offset[k:] += s
     return offset
+
+
+def offset_regions(
+    offset_en_m: np.ndarray, min_m: float = 0.5
+) -> list[tuple[int, int, np.ndarray]]:
+    """The stretches of frames whose map offset (N, 2) is at least ``min_m`` long: (first,
+    last frame, median offset (2,) east, north m) each, in drive order (the regions of the
+    map the batch found shifted)."""
+    off = np.asarray(offset_en_m, dtype=float).reshape(-1, 2)
+    on = np.hypot(off[:, 0], off[:, 1]) >= min_m
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(int), [0]])))
+    starts, ends = edges[::2], edges[1::2]
+    return [(int(a), int(b - 1), np.median(off[a:b], 0)) for a, b in zip(starts, ends, strict=True)]

@@ -30,6 +30,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -44,6 +45,7 @@ from sibcl_fg.errors import ConfigError, DataError
 from sibcl_fg.fusion import FixDecision, OnlineSmoother, fix_covariance, solve_batch
 from sibcl_fg.fusion.anchors import fix_cost, mahalanobis2, refuting_anchors, restart_pose
 from sibcl_fg.fusion.calibration import apply_calibration
+from sibcl_fg.fusion.map_bias import offset_regions
 from sibcl_fg.fusion.se2 import between, compose, inverse, wrap_rad
 from sibcl_fg.geometry.map_pose import MapPose
 from sibcl_fg.io import mark_complete, mark_incomplete
@@ -150,8 +152,9 @@ def candidates(records: list[FrameRecord]) -> tuple[np.ndarray, np.ndarray, Any]
     return fix, cov, (alt, alt_cov)
 
 
-def batch_report(res: Any) -> dict[str, Any]:
-    """What the batch smoother did with the fixes (``summary.json["batch"]``)."""
+def batch_report(res: Any, frame_index: Sequence[int] | None = None) -> dict[str, Any]:
+    """What the batch smoother did with the fixes (``summary.json["batch"]``); ``frame_index``:
+    the drive's frame index of each record (default: the record's own)."""
     out: dict[str, Any] = {
         "fallback_to_odometry": bool(res.fallback),
         "n_fixes_given": int(res.n_given),
@@ -166,6 +169,12 @@ def batch_report(res: Any) -> dict[str, Any]:
     }
     if res.map_offset is not None:
         out["map_offset_max_m"] = float(np.hypot(*res.map_offset.T).max())
+        idx = list(range(len(res.map_offset))) if frame_index is None else list(frame_index)
+        out["map_regions"] = [
+            {"frames": [int(idx[a]), int(idx[b])], "offset_east_m": float(o[0]),
+             "offset_north_m": float(o[1])}
+            for a, b, o in offset_regions(res.map_offset)
+        ]  # fmt: skip
     return out
 
 
@@ -875,7 +884,7 @@ class SequentialLocalizer:
         res = self._solve(records, self.state.deltas, self.state.dts, records[0].prior)
         for r, e, c in zip(records, res.poses, res.covs, strict=True):
             r.est, r.est_cov = e, c
-        self.batch = batch_report(res)
+        self.batch = batch_report(res, [r.index for r in records])
         if res.fallback:
             log.warning("too few fixes agree with the smoothed drive: it is the odometry alone")
         elif res.referee == "anchors":

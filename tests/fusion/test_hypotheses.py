@@ -187,6 +187,11 @@ def test_map_bias_absorbs_a_shifted_region(shift_m):
     assert np.median(err[region]) < 0.5 and np.median(err[~region]) < 0.2
     inside = np.median(biased.map_offset[region], 0)
     assert np.hypot(*(inside - shift_m)) < 0.6 and np.abs(biased.map_offset[:200]).max() < 0.3
+    from sibcl_fg.fusion.map_bias import offset_regions
+
+    (first, last, offset), *more = offset_regions(biased.map_offset)
+    assert not more and abs(first - 250) <= 5 and abs(last - 449) <= 5
+    assert np.hypot(*(offset - shift_m)) < 0.6
 
 
 def test_map_bias_finds_the_region_from_a_start_that_followed_it():
@@ -316,9 +321,18 @@ def test_map_bias_finds_no_region_in_noisy_fixes():
     np.testing.assert_array_equal(on.poses, off.poses)
     # the noise floor and the closure's caps hold them back: without them the same fixes
     # make regions
-    bare = from_dict(FusionConfig, {"map_bias": {"jump_z": 0.0, "jump_close_max_m": 100.0,
-                                                 "region_max_m": 1e4}})  # fmt: skip
-    assert np.abs(solve_batch(bare, *args).map_offset).max() > 0.5
+    from sibcl_fg.fusion.batch import fix_aligned_start
+    from sibcl_fg.fusion.config import MapBiasConfig
+    from sibcl_fg.fusion.map_bias import find_jumps
+
+    bare = MapBiasConfig(jump_z=0.0, jump_close_max_m=100.0, region_max_m=1e4)
+    ref = fix_aligned_start(dead_reckon(T_gt[0], odom), fix, np.ones(n, bool))
+    frames, _ = find_jumps(bare, fix[:, :2], ref[:, :2], np.ones(n, bool),
+                           np.arange(n) * 0.8)  # fmt: skip
+    assert len(frames) >= 2
+    frames, _ = find_jumps(MapBiasConfig(), fix[:, :2], ref[:, :2], np.ones(n, bool),
+                           np.arange(n) * 0.8)  # fmt: skip
+    assert len(frames) == 0
 
 
 def test_batch_recovers_from_an_online_start_locked_onto_wrong_fixes():
