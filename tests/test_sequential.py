@@ -804,3 +804,28 @@ def test_the_causal_batch_restarts_an_online_estimate_the_recent_fixes_refute() 
     # and only every rebatch_every_frames frames
     loc = _rebatch_stub(T_gt[:39], off[:39], fixes[:39], ["gate"] * 39)
     assert loc._rebatch() is None
+
+
+def test_batch_report_names_the_map_regions_by_frame():
+    """summary.json's batch part lists each region the map bias found: the drive's frame
+    indices (records skip frames), the median offset."""
+    from types import SimpleNamespace
+
+    from sibcl_fg.sequential.localizer import batch_report
+
+    n = 40
+    offset = np.zeros((n, 2))
+    offset[10:25] = [1.9, -0.2]
+    res = SimpleNamespace(
+        fallback=False, n_given=n, n_fixes=n, inlier=np.ones(n, bool), rounds=0,
+        hypothesis=np.zeros(n, int), referee="off", n_anchors=0, anchor_inliers=0,
+        anchor_inliers_of_loop=0, map_offset=offset,
+    )  # fmt: skip
+    frames = [k + (3 if k >= 20 else 0) for k in range(n)]  # three frames skipped at 20
+    report = batch_report(res, frames)
+    assert report["map_offset_max_m"] == pytest.approx(np.hypot(1.9, 0.2))
+    (region,) = report["map_regions"]
+    assert region["frames"] == [10, 27]
+    assert region["offset_east_m"] == pytest.approx(1.9) and region["offset_north_m"] == -0.2
+    res.map_offset = np.zeros((n, 2))
+    assert batch_report(res, frames)["map_regions"] == []
