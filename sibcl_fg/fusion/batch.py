@@ -161,7 +161,8 @@ def _graph(
         graph.add(factor)
     biased = drive.offset0 is not None
     if biased:
-        for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps):
+        for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps,
+                                            drive.offset0):  # fmt: skip
             graph.add(factor)
     fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]])
              for k in np.flatnonzero(choice >= 0)]  # fmt: skip

@@ -33,10 +33,15 @@ def _sigmas(s_m: float) -> gtsam.noiseModel.Diagonal:
 
 
 def bias_factors(
-    cfg: MapBiasConfig, step_m: np.ndarray, jumps: np.ndarray
+    cfg: MapBiasConfig,
+    step_m: np.ndarray,
+    jumps: np.ndarray,
+    offset0: np.ndarray | None = None,
 ) -> list[gtsam.NonlinearFactor]:
     """The anchors of the offsets and their random walk N(k) -> N(k+1) (``step_m`` (N-1,) the
-    distance travelled in each step, m; ``jumps``: frames k whose step from k-1 may jump)."""
+    distance travelled in each step, m; ``jumps``: frames k whose step from k-1 may jump;
+    ``offset0`` (N, 2): the offsets the jumps give, whose near-zero stretches between two
+    regions are held firmly like the first and the last)."""
     # each stretch between jumps is held at zero offset by a heavy-tailed (Cauchy) prior on its
     # middle frame: firmly where the map is right, hardly at all where a region is shifted;
     # so after a region the map's own offset is found again (a jump out is otherwise as free
@@ -51,11 +56,13 @@ def bias_factors(
     # error across a region leaks into the offset after it
     firm = _sigmas(cfg.prior_sigma_m)
     spans = [(a, b) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+    outside = [i in (0, len(spans) - 1) for i in range(len(spans))]
+    if offset0 is not None:
+        level = [float(np.hypot(*np.median(offset0[a:b], 0))) for a, b in spans]
+        outside = [o or v < 0.5 * cfg.jump_min_m for o, v in zip(outside, level, strict=True)]
     factors: list[gtsam.NonlinearFactor] = [
-        gtsam.PriorFactorPose2(
-            B(int((a + b) // 2)), gtsam.Pose2(), firm if i in (0, len(spans) - 1) else anchor
-        )
-        for i, (a, b) in enumerate(spans)
+        gtsam.PriorFactorPose2(B(int((a + b) // 2)), gtsam.Pose2(), firm if out else anchor)
+        for (a, b), out in zip(spans, outside, strict=True)
     ]
     sigma = cfg.walk_sigma_m_per_sqrt_m * np.sqrt(np.maximum(step_m, 1e-3))
     sigma[np.asarray(jumps, dtype=int) - 1] = cfg.jump_sigma_m
@@ -134,9 +141,14 @@ def find_jumps(
     # a step between two windows must also part two plateaus: the level of a stretch between
     # jumps (its median) differs by jump_min_m from its neighbours', else the jump is noise
     # or a few frames' wrong fixes (the weakest goes first, the levels are taken again)
+    # (or half that, when the medians of at most 3 windows either side differ by jump_min_m:
+    # a long stretch's median reads the drift too, which can hide a region's edge)
     while found:
         levels = plateau_levels(r, found, w // 2)
         rise = np.hypot(*np.diff(levels, axis=0).T)
+        near = np.hypot(*near_steps(r, found, w // 2, 3 * w).T)
+        rise = np.where((near >= cfg.jump_min_m) & (rise >= 0.5 * cfg.jump_min_m),
+                        np.maximum(rise, near), rise)  # fmt: skip
         if rise.min() >= cfg.jump_min_m:
             break
         log.debug("map bias: the step at frame %d parts no plateaus (%.2f m)",
@@ -149,7 +161,9 @@ def find_jumps(
     at_m = np.zeros(len(found)) if travelled_m is None else np.asarray(travelled_m)[idx[found]]
     tol = (cfg.jump_close_m, cfg.jump_close_per_m, at_m, cfg.jump_close_max_m, cfg.region_max_m)
     closed = closed_regions(step[found], *tol)
-    closed |= closed_regions(np.diff(levels, axis=0), *tol)
+    plateau = np.diff(levels, axis=0)
+    big = np.hypot(*plateau.T) >= cfg.jump_min_m  # the stretches' medians close only real steps
+    closed |= closed_regions(plateau, *tol) & big
     if not closed.all():
         log.info(
             "map bias: steps at frames %s are not closed by a step back; taken for the "
@@ -171,6 +185,21 @@ def step_sigma_m(r: np.ndarray, w: int) -> float:
     mad = np.median(np.abs(d - np.median(d, 0)), 0)
     sigma_r = 1.4826 * float(np.sqrt(np.mean(mad**2))) / np.sqrt(2.0)
     return 1.2533 * sigma_r * float(np.sqrt(3.0 / w))
+
+
+def near_steps(r: np.ndarray, cuts: list[int], margin: int, reach: int) -> np.ndarray:
+    """The step (J, 2) at each of the ``cuts`` (sorted positions in r (M, 2)) between the
+    medians of at most ``reach`` samples either side, ``margin`` samples next to the cut and
+    to the neighbouring cuts left out."""
+    edges = [0, *cuts, len(r)]
+    out = []
+    for k, c in enumerate(cuts):
+        lo = max(edges[k] + (margin if k else 0), c - margin - reach)
+        hi = min(edges[k + 2] - (margin if k + 2 < len(edges) - 1 else 0), c + margin + reach)
+        left = r[lo : c - margin] if c - margin - lo >= 3 else r[max(lo, 0) : c]
+        right = r[c + margin : hi] if hi - c - margin >= 3 else r[c:hi]
+        out.append(np.median(right, 0) - np.median(left, 0))
+    return np.asarray(out).reshape(-1, 2)
 
 
 def plateau_levels(r: np.ndarray, cuts: list[int], margin: int) -> np.ndarray:

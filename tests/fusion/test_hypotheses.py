@@ -498,3 +498,28 @@ def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
     bgm.fix.batch_robust = "fancy"
     with pytest.raises(ValueError, match=r"fix.batch_robust must be one of"):
         solve_batch(bgm, *args)
+
+
+def test_map_bias_absorbs_two_regions():
+    """Two shifted regions (frames 150-300 by 2 m east, 420-560 by 1.5 m north) on an
+    800-frame drive: both are found, and the map between them is held at zero as firmly as
+    before the first and after the second."""
+    from sibcl_fg.fusion.map_bias import offset_regions
+
+    rng = np.random.default_rng(5)
+    n = 800
+    T_gt = curvy_path(n, DT_S, speed_mps=6.0, seed=5)
+    odom = drift_odometry(T_gt, OdomDriftModel(scale_error=0.01, yaw_bias_deg_per_m=0.01), rng)
+    fix, cov, _ = draw_fixes(T_gt, FixErrorModel(0.3, 0.3, 1.0), rng)
+    fix[150:300, :2] += [2.0, 0.0]
+    fix[420:560, :2] += [0.0, 1.5]
+    args = (T_gt[0], PRIOR_COV, odom, np.full(n - 1, DT_S), fix, cov, np.ones(n, bool))
+    res = solve_batch(FusionConfig(), *args)
+    err = position_errors_m(res.poses, T_gt)
+    regions = offset_regions(res.map_offset)
+    assert len(regions) == 2
+    for (a, b, off), (a0, b0, off0) in zip(
+        regions, [(150, 299, (2.0, 0.0)), (420, 559, (0.0, 1.5))], strict=True
+    ):
+        assert abs(a - a0) <= 5 and abs(b - b0) <= 5 and np.hypot(*(off - off0)) < 0.6
+    assert np.median(err) < 0.3 and np.median(err[310:410]) < 0.3
