@@ -163,7 +163,9 @@ def find_jumps(
     closed = closed_regions(step[found], *tol)
     plateau = np.diff(levels, axis=0)
     big = np.hypot(*plateau.T) >= cfg.jump_min_m  # the stretches' medians close only real steps
-    closed |= closed_regions(plateau, *tol) & big
+    for i, j in closed_runs(plateau, *tol):
+        if big[i : j + 1].all():
+            closed[i : j + 1] = True
     if not closed.all():
         log.info(
             "map bias: steps at frames %s are not closed by a step back; taken for the "
@@ -234,9 +236,24 @@ def closed_regions(
     glitch stays in it for the rest of the drive) or fixes that locked onto another mode of
     the search (a wrong start). The earliest closing run from each jump is taken.
     """
+    keep = np.zeros(len(np.reshape(steps, (-1, 2))), bool)
+    for i, j in closed_runs(steps, close_m, close_per_m, at_m, close_max_m, region_max_m):
+        keep[i : j + 1] = True
+    return keep
+
+
+def closed_runs(
+    steps: np.ndarray,
+    close_m: float,
+    close_per_m: float = 0.0,
+    at_m: np.ndarray | None = None,
+    close_max_m: float = np.inf,
+    region_max_m: float = np.inf,
+) -> list[tuple[int, int]]:
+    """The runs (first, last jump) of :func:`closed_regions` (same arguments)."""
     steps = np.reshape(steps, (-1, 2))
     at_m = np.zeros(len(steps)) if at_m is None else np.asarray(at_m, dtype=float)
-    keep = np.zeros(len(steps), bool)
+    runs: list[tuple[int, int]] = []
     i = 0
     while i < len(steps):
         total = np.cumsum(steps[i:], 0)
@@ -246,11 +263,11 @@ def closed_regions(
                               & (span_m <= region_max_m))  # fmt: skip
         if len(back):
             j = i + 1 + int(back[0])
-            keep[i : j + 1] = True
+            runs.append((i, j))
             i = j + 1
         else:
             i += 1
-    return keep
+    return runs
 
 
 def jump_offsets(n: int, frames: np.ndarray, steps: np.ndarray) -> np.ndarray:
