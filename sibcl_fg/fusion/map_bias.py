@@ -159,12 +159,11 @@ def find_jumps(
     # closed by the steps next to the jumps (a drift's slope taken out) or by the stretches'
     # levels (a region's edge smeared over more frames than the margin spoils the first)
     at_m = np.zeros(len(found)) if travelled_m is None else np.asarray(travelled_m)[idx[found]]
-    tol = (cfg.jump_close_m, cfg.jump_close_per_m, at_m, cfg.jump_close_max_m, cfg.region_max_m)
-    closed = closed_regions(step[found], *tol)
+    closed = closed_regions(step[found], cfg, at_m)
     plateau = np.diff(levels, axis=0)
-    big = np.hypot(*plateau.T) >= cfg.jump_min_m  # the stretches' medians close only real steps
-    for i, j in closed_runs(plateau, *tol):
-        if big[i : j + 1].all():
+    real = np.hypot(*plateau.T) >= cfg.jump_min_m  # the stretches' medians close only real steps
+    for i, j in closed_runs(plateau, cfg, at_m):
+        if real[i : j + 1].all():
             closed[i : j + 1] = True
     if not closed.all():
         log.info(
@@ -198,7 +197,7 @@ def near_steps(r: np.ndarray, cuts: list[int], margin: int, reach: int) -> np.nd
     for k, c in enumerate(cuts):
         lo = max(edges[k] + (margin if k else 0), c - margin - reach)
         hi = min(edges[k + 2] - (margin if k + 2 < len(edges) - 1 else 0), c + margin + reach)
-        left = r[lo : c - margin] if c - margin - lo >= 3 else r[max(lo, 0) : c]
+        left = r[lo : c - margin] if c - margin - lo >= 3 else r[lo:c]
         right = r[c + margin : hi] if hi - c - margin >= 3 else r[c:hi]
         out.append(np.median(right, 0) - np.median(left, 0))
     return np.asarray(out).reshape(-1, 2)
@@ -218,37 +217,27 @@ def plateau_levels(r: np.ndarray, cuts: list[int], margin: int) -> np.ndarray:
 
 
 def closed_regions(
-    steps: np.ndarray,
-    close_m: float,
-    close_per_m: float = 0.0,
-    at_m: np.ndarray | None = None,
-    close_max_m: float = np.inf,
-    region_max_m: float = np.inf,
+    steps: np.ndarray, cfg: MapBiasConfig, at_m: np.ndarray | None = None
 ) -> np.ndarray:
     """Which of the jumps (J, 2), in drive order, bound a closed region (J,) bool.
 
     A misregistered region of the map shifts the fixes on entering it and shifts them back on
-    leaving: a run of consecutive jumps whose steps sum to within ``close_m`` of zero, plus
-    ``close_per_m`` of the distance driven between its first and last jump (``at_m`` (J,), m:
-    where each jump is; dead reckoning drifts meanwhile), at most ``close_max_m``, the run no
-    longer than ``region_max_m`` (a region is local). A step
-    that nothing takes back is something else: dead reckoning that jumped (an odometry
+    leaving: a run of consecutive jumps whose steps sum to within ``jump_close_m`` of zero,
+    plus ``jump_close_per_m`` of the distance driven between its first and last jump (``at_m``
+    (J,), m: where each jump is, None: no drift allowed; dead reckoning drifts meanwhile), at
+    most ``jump_close_max_m``, the run no longer than ``region_max_m`` (a region is local). A
+    step that nothing takes back is something else: dead reckoning that jumped (an odometry
     glitch stays in it for the rest of the drive) or fixes that locked onto another mode of
     the search (a wrong start). The earliest closing run from each jump is taken.
     """
     keep = np.zeros(len(np.reshape(steps, (-1, 2))), bool)
-    for i, j in closed_runs(steps, close_m, close_per_m, at_m, close_max_m, region_max_m):
+    for i, j in closed_runs(steps, cfg, at_m):
         keep[i : j + 1] = True
     return keep
 
 
 def closed_runs(
-    steps: np.ndarray,
-    close_m: float,
-    close_per_m: float = 0.0,
-    at_m: np.ndarray | None = None,
-    close_max_m: float = np.inf,
-    region_max_m: float = np.inf,
+    steps: np.ndarray, cfg: MapBiasConfig, at_m: np.ndarray | None = None
 ) -> list[tuple[int, int]]:
     """The runs (first, last jump) of :func:`closed_regions` (same arguments)."""
     steps = np.reshape(steps, (-1, 2))
@@ -258,9 +247,9 @@ def closed_runs(
     while i < len(steps):
         total = np.cumsum(steps[i:], 0)
         span_m = at_m[i + 1 :] - at_m[i]
-        tol = np.minimum(close_m + close_per_m * span_m, close_max_m)
+        tol = np.minimum(cfg.jump_close_m + cfg.jump_close_per_m * span_m, cfg.jump_close_max_m)
         back = np.flatnonzero((np.hypot(total[1:, 0], total[1:, 1]) <= tol)
-                              & (span_m <= region_max_m))  # fmt: skip
+                              & (span_m <= cfg.region_max_m))  # fmt: skip
         if len(back):
             j = i + 1 + int(back[0])
             runs.append((i, j))

@@ -153,7 +153,9 @@ def test_fallback_to_odometry_when_fixes_disagree():
     "section, key, value",
     [("hypotheses", "max_rounds", -1), ("hypotheses", "relocalize_radius_m", 0.0),
      ("fallback", "min_inlier_fraction", 1.5), ("fallback", "inlier_chi2", -1.0),
-     ("map_bias", "jump_close_m", 0.0), ("map_bias", "jump_max_m", 0.5)],
+     ("map_bias", "jump_close_m", 0.0), ("map_bias", "jump_max_m", 0.5),
+     ("map_bias", "jump_z", -1.0), ("map_bias", "jump_close_per_m", 0.5),
+     ("map_bias", "jump_close_max_m", 0.1), ("map_bias", "region_max_m", 0.0)],
 )  # fmt: skip
 def test_bad_settings_name_their_key(section, key, value):
     with pytest.raises(ConfigError, match=f"{section}.{key}"):
@@ -247,20 +249,23 @@ def test_jumps_are_found_on_drift_and_noise():
      ([[3.0, 0.0], [1.5, 1.5], [-1.4, -1.6]], [False, True, True])],  # a glitch, then a region
 )  # fmt: skip
 def test_closed_regions(steps, closed):
+    from sibcl_fg.fusion.config import MapBiasConfig
     from sibcl_fg.fusion.map_bias import closed_regions
 
-    assert closed_regions(np.array(steps), 0.5).tolist() == closed
+    assert closed_regions(np.array(steps), MapBiasConfig(jump_close_m=0.5)).tolist() == closed
 
 
 def test_a_region_closes_within_the_drift_of_its_length():
     """The levels before and after a region differ by what dead reckoning drifted while the
     drive crossed it (the validation downtown 212: 1.1 m over 168 m)."""
+    from sibcl_fg.fusion.config import MapBiasConfig
     from sibcl_fg.fusion.map_bias import closed_regions
 
+    cfg = MapBiasConfig(jump_close_m=0.5, jump_close_per_m=0.005)
     steps = np.array([[0.3, 2.1], [-1.4, -2.4]])  # sum 1.14 m
-    assert not closed_regions(steps, 0.5).any()
-    assert closed_regions(steps, 0.5, 0.005, np.array([20.0, 188.0])).all()  # 0.5 + 0.84 m
-    assert not closed_regions(steps, 0.5, 0.005, np.array([20.0, 50.0])).any()  # 0.65 m
+    assert not closed_regions(steps, cfg).any()
+    assert closed_regions(steps, cfg, np.array([20.0, 188.0])).all()  # 0.5 + 0.84 m
+    assert not closed_regions(steps, cfg, np.array([20.0, 50.0])).any()  # 0.65 m
 
 
 def _glitch_and_wrong_start(seed: int):
