@@ -3,6 +3,14 @@
 The only module of the project that imports kiss_icp. Scans are deskewed by KISS-ICP with the
 per-point KITTI timestamps (fraction of the 10 Hz sweep, 0.5 * (-atan2(y, x) / pi + 1)).
 
+KISS-ICP deskews a scan to the end of its sweep (time fraction 1), so its pose is the sensor's
+at the sweep's end; a KITTI frame's time (the camera's trigger, the OXTS packet, the synthetic
+world's ``t_mid``) is when the LiDAR faces forward, mid-sweep (fraction 0.5). Left so, the
+odometry leads the frame by half a sweep (50 ms: measured on the synthetic drives, its yaw minus
+the truth's was 0.050 s times the yaw rate, which the fused yaw kept at turns). :meth:`KissOdometry.
+register` returns the pose at ``KissConfig.pose_time_frac`` of the sweep instead: the end pose
+moved back along KISS-ICP's own constant-velocity motion (:func:`pose_along_motion`).
+
 :func:`planar_deltas` turns the scan poses ``T_velo2odom`` into the vehicle's planar motion
 between frames: the relative motion of the IMU frame ``T_imu_prev->imu_cur = T_velo2imu
 T_velo2odom_prev^-1 T_velo2odom_cur T_velo2imu^-1`` is expressed in the levelled frame of the
@@ -14,6 +22,7 @@ exactly, so ``dyaw`` is the ZYX yaw of ``M``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +49,9 @@ class KissConfig:
     # m, points lower than this in the velodyne frame are dropped before registration (null:
     # none): on flat open ground the scan's rings move with the sensor and pull ICP to rest
     min_z_m: float | None = None
+    # sweep fraction (0 start, 1 end) of the frame's time, where the returned pose is: 0.5 the
+    # KITTI frame (the LiDAR faces forward at the camera's trigger); 1.0 KISS-ICP's own pose
+    pose_time_frac: float = 0.5
 
     def __post_init__(self) -> None:
         from sibcl_fg.config import ConfigError, check_range
@@ -55,6 +67,7 @@ class KissConfig:
         check_range("min_z_m", self.min_z_m, ge=-1000, le=1000, none_ok=True)
         check_range("max_points_per_voxel", self.max_points_per_voxel, ge=1)
         check_range("max_threads", self.max_threads, ge=0, le=MAX_THREADS)
+        check_range("pose_time_frac", self.pose_time_frac, ge=0, le=1)
 
 
 SWEEP_S = 0.1
@@ -140,6 +153,57 @@ def planar_deltas(
     return np.stack([d[:, 0], d[:, 1], dyaw], -1)
 
 
+def _hat(w: np.ndarray) -> np.ndarray:
+    """(3, 3) cross-product matrix of (3,)."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _so3_coefs(theta: float) -> tuple[float, float, float]:
+    """sin(t) / t, (1 - cos t) / t^2, (t - sin t) / t^3 (Taylor series near 0)."""
+    if theta < 1e-4:
+        t2 = theta * theta
+        return 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
+    return (math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta**2,
+            (theta - math.sin(theta)) / theta**3)  # fmt: skip
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """The twist (6,) = (v, w) of a rigid motion (4, 4): ``T = exp([w]x, v)`` (rotations
+    below pi)."""
+    R, t = np.asarray(T, np.float64)[:3, :3], np.asarray(T, np.float64)[:3, 3]
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    theta = math.acos(c)
+    vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    a, b, _ = _so3_coefs(theta)
+    w = vee / (2.0 * a)  # (R - R^T) / 2 = sin(t) [u]x
+    W = _hat(w)
+    # V^-1 = I - W / 2 + (1 - a / (2 b)) / t^2 W^2 (series 1 / 12 near 0)
+    k = 1.0 / 12.0 + theta**2 / 720.0 if theta < 1e-4 else (1.0 - a / (2.0 * b)) / theta**2
+    v = (np.eye(3) - 0.5 * W + k * W @ W) @ t
+    return np.concatenate([v, w])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """The rigid motion (4, 4) of a twist (6,) = (v, w) (:func:`se3_log`'s inverse)."""
+    v, w = np.asarray(xi, np.float64)[:3], np.asarray(xi, np.float64)[3:]
+    theta = float(np.linalg.norm(w))
+    a, b, c = _so3_coefs(theta)
+    W = _hat(w)
+    T = np.eye(4)
+    T[:3, :3] = np.eye(3) + a * W + b * W @ W
+    T[:3, 3] = (np.eye(3) + b * W + c * W @ W) @ v
+    return T
+
+
+def pose_along_motion(T_end: np.ndarray, T_motion: np.ndarray, s: float) -> np.ndarray:
+    """The pose ``T_end exp(s log(T_motion))`` (4, 4): ``T_end`` moved by ``s`` of the
+    constant-velocity motion ``T_motion`` (the motion of one frame, in the frame of the earlier
+    pose, as KISS-ICP's ``last_delta``); ``s = -1`` gives the pose a frame before."""
+    if s == 0.0:
+        return np.array(T_end, np.float64)
+    return np.asarray(T_end, np.float64) @ se3_exp(s * se3_log(T_motion))
+
+
 def kitti_time_frac(points_xyz: np.ndarray) -> np.ndarray:
     """Per-point time within the sweep in [0, 1] from the azimuth, as KISS-ICP does for KITTI."""
     return 0.5 * (-np.arctan2(points_xyz[:, 1], points_xyz[:, 0]) / np.pi + 1.0)
@@ -179,11 +243,14 @@ class KissOdometry:
         self._icp.last_delta = T.copy()
 
     def register(self, points_xyz: np.ndarray, time_frac: np.ndarray | None = None) -> np.ndarray:
-        """Register one scan (N, 3) in the velodyne frame; return its pose T_velo2odom (4, 4)."""
+        """Register one scan (N, 3) in the velodyne frame; return its pose T_velo2odom (4, 4)
+        at ``pose_time_frac`` of the sweep (module docstring)."""
         pts = np.ascontiguousarray(points_xyz[:, :3], dtype=np.float64)
         if time_frac is None:
             time_frac = kitti_time_frac(pts)
         pts, time_frac = drop_low_points(pts, np.asarray(time_frac), self.cfg.min_z_m)
         self._icp.register_frame(pts, np.ascontiguousarray(time_frac, dtype=np.float64))
         self.n_registered += 1
-        return self._icp.last_pose.copy()
+        # KISS-ICP's pose is the sweep's end; the sweep's motion is its new last_delta
+        return pose_along_motion(self._icp.last_pose, self._icp.last_delta,
+                                 self.cfg.pose_time_frac - 1.0)  # fmt: skip

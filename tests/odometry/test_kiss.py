@@ -3,6 +3,8 @@ pipeline tests and scripts/bench_kiss_icp_synth.py)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -93,8 +95,9 @@ def test_seed_motion_starts_the_model_and_min_z_drops_low_points() -> None:
     seed[0, 3] = 0.5
     odo.seed_motion(seed)
     T0 = odo.register(scan, np.zeros(len(scan)))
-    # the first scan's pose is the seeded prediction (nothing to align to yet)
-    assert T0[0, 3] == pytest.approx(0.5, abs=1e-9)
+    # the first scan's sweep ends at the seeded prediction (nothing to align to yet); the frame's
+    # pose (mid-sweep, pose_time_frac 0.5) is half the seeded motion before that
+    assert T0[0, 3] == pytest.approx(0.25, abs=1e-9)
     with pytest.raises(RuntimeError, match="registered already"):
         odo.seed_motion(seed)
     with pytest.raises(ValueError, match="finite"):
@@ -109,3 +112,68 @@ def test_seed_motion_starts_the_model_and_min_z_drops_low_points() -> None:
     assert not np.any(kept[:, 2] == -1.7) and len(kept) > 0.5 * n  # the floor is gone
     np.testing.assert_array_equal(t_kept, t[scan[:, 2] >= -1.0])
     assert drop_low_points(scan, t, None)[0] is scan
+
+
+def _twist_series_exp(xi: np.ndarray) -> np.ndarray:
+    """exp of the 4 x 4 twist matrix by its power series (the reference of se3_exp)."""
+    M = np.zeros((4, 4))
+    v, w = xi[:3], xi[3:]
+    M[:3, :3] = [[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]]
+    M[:3, 3] = v
+    E, P = np.eye(4), np.eye(4)
+    for k in range(1, 40):
+        P = P @ M / k
+        E = E + P
+    return E
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-7, 1e-3, 0.3, 2.0])
+def test_se3_exp_log_match_the_series_and_invert(scale: float) -> None:
+    from sibcl_fg.odometry.kiss import se3_exp, se3_log
+
+    xi = np.random.default_rng(3).normal(size=6) * scale
+    T = se3_exp(xi)
+    np.testing.assert_allclose(T, _twist_series_exp(xi), atol=1e-12)
+    np.testing.assert_allclose(se3_log(T), xi, atol=1e-9)
+
+
+def test_pose_along_motion_walks_the_constant_velocity_screw() -> None:
+    from sibcl_fg.odometry.kiss import pose_along_motion, se3_exp
+
+    rng = np.random.default_rng(4)
+    T_end, D = se3_exp(rng.normal(size=6)), se3_exp(rng.normal(size=6) * 0.3)
+    np.testing.assert_allclose(pose_along_motion(T_end, D, 0.0), T_end, atol=1e-12)
+    np.testing.assert_allclose(pose_along_motion(T_end, D, -1.0), T_end @ np.linalg.inv(D),
+                               atol=1e-12)  # fmt: skip
+    half = pose_along_motion(T_end, D, -0.5)
+    np.testing.assert_allclose(pose_along_motion(half, D, -0.5), T_end @ np.linalg.inv(D),
+                               atol=1e-12)  # fmt: skip
+
+
+def test_register_returns_the_pose_at_the_frames_time_in_the_sweep() -> None:
+    """KISS-ICP's pose is the sweep's end: the frame's (pose_time_frac) is that pose moved back
+    along the motion KISS-ICP estimated for the sweep; 1.0 returns KISS-ICP's own."""
+    from sibcl_fg.config import ConfigError
+    from sibcl_fg.odometry.kiss import KissConfig, KissOdometry, pose_along_motion
+
+    rng = np.random.default_rng(5)
+    n = 3000
+    room = rng.uniform(-12, 12, (n, 3))
+    side = rng.integers(0, 4, n)
+    room[side == 0, 0], room[side == 1, 0] = 12.0, -9.0
+    room[side == 2, 1], room[side == 3, 1] = 7.0, -11.0
+    odos = {f: KissOdometry(KissConfig(max_threads=1, deskew=False, pose_time_frac=f))
+            for f in (0.5, 0.25, 1.0)}  # fmt: skip
+    yaw = 0.05  # rad a frame: a turn
+    for k in range(4):
+        c, s = np.cos(-k * yaw), np.sin(-k * yaw)
+        scan = room @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+        poses = {f: o.register(scan, np.full(n, 0.5)) for f, o in odos.items()}
+    end, last = poses[1.0], odos[1.0]._icp.last_delta
+    assert math.atan2(end[1, 0], end[0, 0]) == pytest.approx(3 * yaw, abs=2e-3)
+    for f in (0.5, 0.25):
+        np.testing.assert_allclose(poses[f], pose_along_motion(end, last, f - 1.0), atol=1e-9)
+        lag = math.atan2(end[1, 0], end[0, 0]) - math.atan2(poses[f][1, 0], poses[f][0, 0])
+        assert lag == pytest.approx((1.0 - f) * yaw, abs=2e-3)
+    with pytest.raises(ConfigError, match="pose_time_frac"):
+        KissConfig(pose_time_frac=1.5)
