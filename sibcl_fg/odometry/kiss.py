@@ -230,6 +230,9 @@ class KissOdometry:
         kcfg.registration.max_num_threads = self.cfg.max_threads
         self._icp = KissICP(kcfg)
         self.n_registered = 0
+        self._seeded = False
+        self._first_end: np.ndarray | None = None  # the first scan's end pose, when unseeded
+        self._C = np.eye(4)  # left correction of the poses after an unseeded first scan
 
     def seed_motion(self, T_delta_velo: np.ndarray) -> None:
         """Start the constant-velocity model at ``T_delta_velo`` (4, 4, the velodyne's motion
@@ -241,10 +244,13 @@ class KissOdometry:
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"seed_motion: expected a finite (4, 4) motion, got {T.shape}")
         self._icp.last_delta = T.copy()
+        self._seeded = True
 
     def register(self, points_xyz: np.ndarray, time_frac: np.ndarray | None = None) -> np.ndarray:
         """Register one scan (N, 3) in the velodyne frame; return its pose T_velo2odom (4, 4)
-        at ``pose_time_frac`` of the sweep (module docstring)."""
+        at ``pose_time_frac`` of the sweep (module docstring). Without a seeded motion the
+        first scan's pose is its sweep's end and the later ones are moved so that the first
+        step, too, runs between the frames' times (at the second sweep's motion)."""
         pts = np.ascontiguousarray(points_xyz[:, :3], dtype=np.float64)
         if time_frac is None:
             time_frac = kitti_time_frac(pts)
@@ -252,5 +258,16 @@ class KissOdometry:
         self._icp.register_frame(pts, np.ascontiguousarray(time_frac, dtype=np.float64))
         self.n_registered += 1
         # KISS-ICP's pose is the sweep's end; the sweep's motion is its new last_delta
-        return pose_along_motion(self._icp.last_pose, self._icp.last_delta,
-                                 self.cfg.pose_time_frac - 1.0)  # fmt: skip
+        s = self.cfg.pose_time_frac - 1.0
+        end, motion = self._icp.last_pose, self._icp.last_delta
+        if self.n_registered == 1 and not self._seeded:
+            # no motion known for the first sweep: its pose is the sweep's end; the second
+            # sweep's motion moves every later pose so that the first step runs between the
+            # two frames' times as the others do (C = E exp(-s xi) E^-1: the odometry frame
+            # is KISS-ICP's turned about the first pose, relative poses are unchanged)
+            self._first_end = end.copy()
+            return end.copy()
+        if self.n_registered == 2 and self._first_end is not None:
+            E = self._first_end
+            self._C = E @ se3_exp(-s * se3_log(motion)) @ np.linalg.inv(E)
+        return self._C @ pose_along_motion(end, motion, s)

@@ -152,7 +152,8 @@ def test_pose_along_motion_walks_the_constant_velocity_screw() -> None:
 
 def test_register_returns_the_pose_at_the_frames_time_in_the_sweep() -> None:
     """KISS-ICP's pose is the sweep's end: the frame's (pose_time_frac) is that pose moved back
-    along the motion KISS-ICP estimated for the sweep; 1.0 returns KISS-ICP's own."""
+    along the motion KISS-ICP estimated for the sweep (1.0: KISS-ICP's own); every step, the
+    first one of an unseeded start too, is the motion between the frames' times."""
     from sibcl_fg.config import ConfigError
     from sibcl_fg.odometry.kiss import KissConfig, KissOdometry, pose_along_motion
 
@@ -164,16 +165,28 @@ def test_register_returns_the_pose_at_the_frames_time_in_the_sweep() -> None:
     room[side == 2, 1], room[side == 3, 1] = 7.0, -11.0
     odos = {f: KissOdometry(KissConfig(max_threads=1, deskew=False, pose_time_frac=f))
             for f in (0.5, 0.25, 1.0)}  # fmt: skip
-    yaw = 0.05  # rad a frame: a turn
+    yaw = 0.05  # rad a frame: a steady turn
+    poses: dict[float, list[np.ndarray]] = {f: [] for f in odos}
     for k in range(4):
         c, s = np.cos(-k * yaw), np.sin(-k * yaw)
         scan = room @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
-        poses = {f: o.register(scan, np.full(n, 0.5)) for f, o in odos.items()}
-    end, last = poses[1.0], odos[1.0]._icp.last_delta
-    assert math.atan2(end[1, 0], end[0, 0]) == pytest.approx(3 * yaw, abs=2e-3)
+        for f, o in odos.items():
+            poses[f].append(o.register(scan, np.full(n, 0.5)))
+    yaw_of = lambda T: math.atan2(T[1, 0], T[0, 0])  # noqa: E731
+    end = poses[1.0][-1]
+    assert yaw_of(end) == pytest.approx(3 * yaw, abs=2e-3)
     for f in (0.5, 0.25):
-        np.testing.assert_allclose(poses[f], pose_along_motion(end, last, f - 1.0), atol=1e-9)
-        lag = math.atan2(end[1, 0], end[0, 0]) - math.atan2(poses[f][1, 0], poses[f][0, 0])
-        assert lag == pytest.approx((1.0 - f) * yaw, abs=2e-3)
+        P = poses[f]
+        step0 = np.linalg.inv(P[0]) @ P[1]  # an unseeded start: still a whole frame's turn
+        assert yaw_of(step0) == pytest.approx(yaw, abs=2e-3)
+        for k in range(1, 3):  # later steps as KISS-ICP's (a steady turn)
+            np.testing.assert_allclose(np.linalg.inv(P[k]) @ P[k + 1],
+                                       np.linalg.inv(poses[1.0][k]) @ poses[1.0][k + 1],
+                                       atol=2e-3)  # fmt: skip
+        # the newest pose: the end moved back by (1 - f) of the sweep's motion, up to the
+        # odometry frame's fixed turn about the first pose
+        back = np.linalg.inv(end) @ pose_along_motion(end, odos[f]._icp.last_delta, f - 1.0)
+        C = odos[f]._C
+        np.testing.assert_allclose(np.linalg.inv(C) @ P[-1], end @ back, atol=1e-9)
     with pytest.raises(ConfigError, match="pose_time_frac"):
         KissConfig(pose_time_frac=1.5)
