@@ -76,6 +76,17 @@ def test_oxts_motion_velo_moves_the_velodyne_as_the_imu_moves() -> None:
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
+def _box_walls(rng: np.random.Generator, n: int, x_m: tuple[float, float],
+               y_m: tuple[float, float], half_m: float) -> np.ndarray:  # fmt: skip
+    """(n, 3) points on the four walls x = x_m, y = y_m of a box room (heights drawn in
+    +-half_m; the caller may redraw them)."""
+    wall = rng.uniform(-half_m, half_m, (n, 3))
+    side = rng.integers(0, 4, n)
+    wall[side == 0, 0], wall[side == 1, 0] = x_m[1], x_m[0]
+    wall[side == 2, 1], wall[side == 3, 1] = y_m[1], y_m[0]
+    return wall
+
+
 def test_seed_motion_starts_the_model_and_min_z_drops_low_points() -> None:
     from sibcl_fg.config import ConfigError
     from sibcl_fg.odometry.kiss import KissConfig, KissOdometry
@@ -83,10 +94,7 @@ def test_seed_motion_starts_the_model_and_min_z_drops_low_points() -> None:
     rng = np.random.default_rng(0)
     # a box room 20 x 20 x 4 m around the sensor: walls and a floor 1.7 m below it
     n = 4000
-    wall = rng.uniform(-10, 10, (n, 3))
-    side = rng.integers(0, 4, n)
-    wall[side == 0, 0], wall[side == 1, 0] = 10.0, -10.0
-    wall[side == 2, 1], wall[side == 3, 1] = 10.0, -10.0
+    wall = _box_walls(rng, n, (-10.0, 10.0), (-10.0, 10.0), 10.0)
     wall[:, 2] = rng.uniform(-1.7, 2.3, n)
     floor = np.c_[rng.uniform(-10, 10, (n, 2)), np.full(n, -1.7)]
     scan = np.r_[wall, floor]
@@ -159,10 +167,7 @@ def test_register_returns_the_pose_at_the_frames_time_in_the_sweep() -> None:
 
     rng = np.random.default_rng(5)
     n = 3000
-    room = rng.uniform(-12, 12, (n, 3))
-    side = rng.integers(0, 4, n)
-    room[side == 0, 0], room[side == 1, 0] = 12.0, -9.0
-    room[side == 2, 1], room[side == 3, 1] = 7.0, -11.0
+    room = _box_walls(rng, n, (-9.0, 12.0), (-11.0, 7.0), 12.0)  # not symmetric: yaw observable
     odos = {f: KissOdometry(KissConfig(max_threads=1, deskew=False, pose_time_frac=f))
             for f in (0.5, 0.25, 1.0)}  # fmt: skip
     yaw = 0.05  # rad a frame: a steady turn
