@@ -403,6 +403,26 @@ def test_drive_medians_split_the_validation_by_drive():
     assert b["position_m"] == float("inf") and b["lost_pct"] == 50.0
 
 
+def test_worst_drive_score_is_the_largest_drive_median():
+    """``best_metric: worst_drive_position_m``: a drive that gets worse is not hidden by the
+    pooled median of the others."""
+    from sibcl_fg.training.validation import position_median, validation_score
+
+    def rec(drive, lon):
+        return {"frame_id": f"2030_01_01/{drive}/image_02/data/0000000001.png",
+                "lateral_m": 0.0, "longitudinal_m": lon, "yaw_deg": 0.0, "loss": lon}  # fmt: skip
+
+    good = [rec("a", 0.1)] * 4 + [rec("b", 0.2)] * 4 + [rec("c", 0.5)] * 2
+    worse_c = [rec("a", 0.05)] * 4 + [rec("b", 0.15)] * 4 + [rec("c", 0.9)] * 2
+    # the pooled median improves although drive c got worse ...
+    assert position_median(worse_c) < position_median(good)
+    # ... the worst drive's median does not
+    assert validation_score(good, "worst_drive_position_m") == pytest.approx(0.5)
+    assert validation_score(worse_c, "worst_drive_position_m") == pytest.approx(0.9)
+    assert validation_score([], "worst_drive_position_m") == float("inf")
+    assert validation_score(good, "position_median_m") == pytest.approx(0.2)
+
+
 def test_validation_solver_iterations_are_set_and_restored():
     from sibcl_fg.solver.lm import LMSolver, SolverConfig
     from sibcl_fg.training.validation import solver_iterations

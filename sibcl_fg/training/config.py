@@ -110,7 +110,11 @@ class TrainConfig:
     # LM iterations a level in validation (null: the model's, i.e. training's few); the bundle
     # runs 20 at test time, and a checkpoint ranks differently at 5 than at 20
     val_solver_iterations: int | None = None
-    best_metric: Literal["position_median_m", "loss"] = "position_median_m"
+    # what best.pt is chosen on: the pooled median position error, the worst drive's median
+    # (a town that gets worse cannot hide behind the others), or the validation loss
+    best_metric: Literal["position_median_m", "worst_drive_position_m", "loss"] = (
+        "position_median_m"
+    )
     checkpoint_every: int = 200  # steps between last.pt writes (and at the end)
     device: str = "auto"  # auto | cpu | cuda
     find_unused_parameters: bool = True  # DDP: tolerate parameters without gradient

@@ -85,10 +85,15 @@ def drive_medians(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 
 def validation_score(records: list[dict[str, Any]], metric: str) -> float:
-    """The score of ``metric`` (``"loss"`` or ``"position_median_m"``); inf without frames."""
+    """The score of ``metric`` (``"loss"``, ``"position_median_m"`` pooled, or
+    ``"worst_drive_position_m"``: the largest of the drives' median position errors, m); inf
+    without frames."""
     if metric == "loss":
         losses = [r["loss"] for r in records if r["loss"] is not None]
         return float(np.mean(losses)) if losses else math.inf
+    if metric == "worst_drive_position_m":
+        by_drive = drive_medians(records)
+        return max((d["position_m"] for d in by_drive.values()), default=math.inf)
     return position_median(records)
 
 
