@@ -83,7 +83,9 @@ val_every: 200              # steps (a validation at 512 px / 5000 points: ~15 m
 val_max_frames: 120
 val_batch_size: 1
 val_solver_iterations: 20   # LM iterations a level in validation: the bundle's test-time 20
-best_metric: position_median_m
+# best.pt: the worst validation drive's median (twelfth session; until step 20175 the pooled
+# median, which kept falling while the rural drive's rose from 0.31 m at step 8800 to 0.52 m)
+best_metric: worst_drive_position_m
 checkpoint_every: 25        # steps
 device: auto
 init_weights: sibcl_fg/assets/sibcl_default.pt  # a new campaign fine-tunes the bundled model
