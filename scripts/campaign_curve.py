@@ -11,7 +11,9 @@ their source, default ``evaluate``). Columns: step, samples
 (step x batch), train_hours (wall clock of the training processes up to that step, summed
 over the stretches of the log), source (``train_val``: at the training sizes;
 ``val_512px_5000pts``: at other sizes, see ``data.val_sample``; ``evaluate``), position /
-lateral / longitudinal / yaw medians and lost share.
+lateral / longitudinal / yaw medians and lost share, and the worst drive's median position error
+with that drive (``worst_drive_position_m``, ``worst_drive``: from the line's ``val_by_drive``,
+empty where it has none; the pooled median hid a validation town getting worse).
 Existing rows of ``--out`` are kept (a campaign spans sessions); a step is written once.
 """
 
@@ -23,20 +25,25 @@ import json
 from pathlib import Path
 
 COLUMNS = ("step", "samples", "train_hours", "source", "position_median_m", "lateral_median_m",
-           "longitudinal_median_m", "yaw_median_deg", "lost_pct")  # fmt: skip
+           "longitudinal_median_m", "yaw_median_deg", "lost_pct", "worst_drive_position_m",
+           "worst_drive")  # fmt: skip
 
 
-def _row(step: int, batch: int, hours: float | None, source: str, m: dict) -> dict:
+def _row(step: int, batch: int, hours: float | None, source: str, m: dict,
+         by_drive: dict | None = None) -> dict:  # fmt: skip
     def med(axis: str) -> float | None:
         v = (m.get(axis) or {}).get("median")
         return None if v is None else round(float(v), 4)
 
     pos = m.get("position_median_m")
+    worst = max(by_drive.items(), key=lambda kv: kv[1]["position_m"]) if by_drive else None
     return {"step": step, "samples": step * batch,
             "train_hours": None if hours is None else round(hours, 3), "source": source,
             "position_median_m": None if pos is None else round(float(pos), 4),
             "lateral_median_m": med("lateral"), "longitudinal_median_m": med("longitudinal"),
-            "yaw_median_deg": med("yaw"), "lost_pct": m.get("lost_pct")}  # fmt: skip
+            "yaw_median_deg": med("yaw"), "lost_pct": m.get("lost_pct"),
+            "worst_drive_position_m": None if worst is None else round(worst[1]["position_m"], 4),
+            "worst_drive": None if worst is None else worst[0]}  # fmt: skip
 
 
 TRAIN_IMAGE_SIZE = (416, 128)
@@ -111,7 +118,7 @@ def main() -> None:
             # a rescore is best.pt's score under a changed validation, at best.pt's step
             st = int(e["best_step"] if e["kind"] == "val_rescore" else e["step"])
             src = source_of(e)
-            rows[(st, src)] = _row(st, a.batch, hours_at(st), src, e["val"])
+            rows[(st, src)] = _row(st, a.batch, hours_at(st), src, e["val"], e.get("val_by_drive"))
     for item in a.eval:
         step_s, _, path = item.partition("=")
         m = json.loads((Path(path) / "metrics.json").read_text())

@@ -53,3 +53,22 @@ def test_sources_per_protocol_and_rescore_at_best_step(tmp_path, run_script):
         (50, "val_512px_5000pts_bnbatch_it20", 0.9),
         (50, "val_512px_5000pts_bnbatch_it20_img624x192", 0.6),
     ]
+
+
+def test_worst_drive_column_names_the_drive_that_got_worse(tmp_path, run_script):
+    by = lambda a, b: {"d/a": {"position_m": a}, "d/b": {"position_m": b}}  # noqa: E731
+    lines = [
+        {"kind": "train", "step": 10, "time": 360.0},
+        {**_val(10, 0.30, norm_stats="batch"), "val_by_drive": by(0.25, 0.35)},
+        {**_val(20, 0.28, norm_stats="batch"), "val_by_drive": by(0.20, 0.50)},
+        _val(30, 0.27, norm_stats="batch"),  # a line without the drives' medians
+    ]
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps(e) + "\n" for e in lines))
+    out = tmp_path / "curve.csv"
+    res = run_script("campaign_curve.py", "--log", log, "--out", out, "--png", tmp_path / "c.png")
+    assert res.returncode == 0, res.stderr
+    rows = list(csv.DictReader(open(out, newline="")))
+    got = [(r["position_median_m"], r["worst_drive_position_m"], r["worst_drive"]) for r in rows]
+    # the pooled median falls from 10 to 20 while drive b gets worse
+    assert got == [("0.3", "0.35", "d/b"), ("0.28", "0.5", "d/b"), ("0.27", "", "")]
