@@ -148,10 +148,18 @@ def main() -> None:
             ]
             if pts:
                 ax.plot(*zip(*pts, strict=True), mk, label=src)
+            worst = [
+                (int(r["samples"]), float(r["worst_drive_position_m"]))
+                for r in ordered
+                if r["source"] == src and r.get("worst_drive_position_m") not in (None, "")
+            ]
+            if worst:
+                ax.plot(*zip(*worst, strict=True), ":", label=f"{src}, worst drive")
         ax.set_xlabel("training samples")
         ax.set_ylabel("validation position median (m)")
+        ax.set_yscale("log")  # metres early, decimetres late
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=7, loc="upper right")
         fig.tight_layout()
         fig.savefig(a.png, dpi=110)
     except ImportError:
