@@ -108,7 +108,7 @@ val_every: 200
 val_max_frames: 120
 val_batch_size: 1
 val_solver_iterations: 20
-best_metric: position_median_m
+best_metric: worst_drive_position_m
 checkpoint_every: 25
 device: auto
 find_unused_parameters: true
