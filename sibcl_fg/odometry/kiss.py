@@ -153,6 +153,8 @@ def planar_deltas(
     return np.stack([d[:, 0], d[:, 1], dyaw], -1)
 
 
+# numpy SE(3) exp / log of one pose: geometry.pose has the batched torch twins (skew, so3_exp),
+# but this module stays free of torch (its odometry process needs numpy and kiss_icp only)
 def _hat(w: np.ndarray) -> np.ndarray:
     """(3, 3) cross-product matrix of (3,)."""
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
@@ -171,9 +173,9 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     """The twist (6,) = (v, w) of a rigid motion (4, 4): ``T = exp([w]x, v)`` (rotations
     below pi)."""
     R, t = np.asarray(T, np.float64)[:3, :3], np.asarray(T, np.float64)[:3, 3]
-    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
-    theta = math.acos(c)
     vee = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    # atan2(|sin|, cos) as geometry.pose.rotation_angle: accurate for small angles, unlike acos
+    theta = math.atan2(float(np.linalg.norm(vee)) / 2.0, (float(np.trace(R)) - 1.0) / 2.0)
     a, b, _ = _so3_coefs(theta)
     w = vee / (2.0 * a)  # (R - R^T) / 2 = sin(t) [u]x
     W = _hat(w)
