@@ -421,6 +421,12 @@ def test_worst_drive_score_is_the_largest_drive_median():
     assert validation_score(worse_c, "worst_drive_position_m") == pytest.approx(0.9)
     assert validation_score([], "worst_drive_position_m") == float("inf")
     assert validation_score(good, "position_median_m") == pytest.approx(0.2)
+    # a metric the trainer does not know is refused in one line naming the key
+    from sibcl_fg.config import ConfigError, load_config
+    from sibcl_fg.training.config import TrainConfig
+
+    with pytest.raises(ConfigError, match=r"best_metric: expected one of .*worst_drive"):
+        load_config(TrainConfig, None, ["best_metric=worst_town"])
 
 
 def test_validation_solver_iterations_are_set_and_restored():
