@@ -1,6 +1,9 @@
 #!/bin/bash
 # Generate the synthetic worlds of training, validation and held-out evaluation.
-#   scripts/gen_worlds.sh train   # 12 towns (4 per style), seeds 101-113, 2 drives x 150 frames
+#   scripts/gen_worlds.sh train   # 16 towns (4 suburb, 4 downtown, 8 rural), seeds 101-123,
+#                                 # 2 drives x 150 frames; rural 120-123 (thirteenth session,
+#                                 # with the rural relief) because the campaign's rural error
+#                                 # rose while it trained on four rural towns
 #                                 # (TRAIN_FRAMES=60: fewer; seeds chosen so that no two towns of
 #                                 # train + val share a date folder: they are merged)
 #   scripts/gen_worlds.sh val     # 3 validation towns, seeds 201-203, 1 drive x 120 frames
@@ -20,7 +23,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 case "${1:-}" in
   train) specs="downtown:101 suburb:105 rural:109 downtown:102 suburb:106 rural:113
-                downtown:103 suburb:107 rural:111 downtown:104 suburb:108 rural:112"
+                downtown:103 suburb:107 rural:111 downtown:104 suburb:108 rural:112
+                rural:120 rural:121 rural:122 rural:123"
          args="--drives 2 --frames ${TRAIN_FRAMES:-150}" ;;
   val) specs="suburb:201 downtown:202 rural:203"; args="--drives 1 --frames 120" ;;
   test) specs="suburb:401 downtown:402 rural:403 suburb:404 downtown:405 rural:406

@@ -247,10 +247,15 @@ def test_calibrate_fixes_recovers_a_known_scale(tmp_path: Path) -> None:
             "fix_yaw_deg": np.degrees(err[k, 2]), "fix_status": "used",
             "fix_cov_ee": C[0, 0], "fix_cov_en": 0.0, "fix_cov_ey": 0.0,
             "fix_cov_nn": C[1, 1], "fix_cov_ny": 0.0, "fix_cov_yy": C[2, 2],
+            "fix_err_lateral_m": err[k, 1], "fix_err_longitudinal_m": err[k, 0],
         })  # fmt: skip
     write_table(tmp_path / "frames.csv", FRAMES_COLUMNS, rows)
     res = calibrate_fixes([tmp_path])
     assert 3.2 < res["cov_scale"] < 4.8
+    # independent errors: one frame per error
+    corr = res["correlation_frames"]
+    assert corr["lateral"] == pytest.approx(1.0, abs=0.3) and len(corr["runs"]) == 1
+    assert corr["longitudinal"] == pytest.approx(1.0, abs=0.3)
     assert res["n_fixes"] == n
     assert 1.9 < res["nees_median_scaled"] < 2.9
 
@@ -338,6 +343,15 @@ def test_multi_frame_fixes_and_the_search_alternatives(synth_root: Path, tmp_pat
     later = np.isfinite(c1["fix_east_m"][1:]) & np.isfinite(c3["fix_east_m"][1:])
     assert later.any() and not np.allclose(c1["fix_east_m"][1:][later],
                                            c3["fix_east_m"][1:][later])  # fmt: skip
+    # a fix from j frames' points has its covariance times j (frame 0: one frame; frame 1,
+    # whose prior is the same in both runs, two), so the shared points count once per frame
+    smooth(_cfg(synth_root, "offline", "fix_frames=3", "fix_frames_cov_inflate=false"),
+           tmp_path / "k3raw", model=model)  # fmt: skip
+    raw = read_frames_csv(tmp_path / "k3raw" / "frames.csv")
+    assert raw["fix_east_m"][:2] == pytest.approx(c3["fix_east_m"][:2], abs=1e-6)
+    for key in ("fix_cov_ee", "fix_cov_nn", "fix_cov_yy"):
+        assert c3[key][0] == pytest.approx(raw[key][0], rel=1e-6)
+        assert c3[key][1] == pytest.approx(2.0 * raw[key][1], rel=1e-6)
     with pytest.raises(ConfigError, match="fix_frames"):
         _cfg(synth_root, "single", "fix_frames=3")
     # each fix carries its search logit, each alternative its own (no higher: the modes

@@ -10,6 +10,9 @@
 * :func:`fit_cov_coef`: the heteroscedastic factor ``exp(c0 + c1 logit(peak mass) + c2 cost)``
   on ``P`` by a Student-t likelihood of the errors (robust to lost fixes), its median NEES then
   brought to the chi-square median (``ModelConfig.cov_coef``).
+* :func:`correlation_frames`: the integrated autocorrelation time of a series of fix errors
+  (frames): how many consecutive fixes share one error, so how much fewer independent fixes a
+  drive holds than frames (``FixConfig.factor_inflation``).
 * :func:`reliability_table`: fixes binned by predicted position sigma, with the measured RMS
   and median position error per bin (a calibrated sigma lies on the diagonal).
 * :func:`confidence_report`: all of it for per-frame records of ``sibcl-fg evaluate``.
@@ -49,6 +52,31 @@ def auc(score: Any, positive: Any) -> float | None:
     ranks[order] = np.repeat(avg, counts)
     u = ranks[y].sum() - n_pos * (n_pos + 1) / 2.0
     return float(u / (n_pos * n_neg))
+
+
+def correlation_frames(x: Any, max_lag: int = 100, cutoff: float = 0.05) -> float | None:
+    """Integrated autocorrelation time ``1 + 2 sum_k rho_k`` (frames) of the series ``x`` (N,)
+    (one error component per frame, NaN where there is no fix), the sum taken up to the first
+    lag whose autocorrelation ``rho_k`` (over the pairs both finite) falls below ``cutoff``;
+    1 for independent errors. None with fewer than 10 finite values or no variance."""
+    v = np.asarray(x, dtype=np.float64).reshape(-1)
+    ok = np.isfinite(v)
+    if ok.sum() < 10:
+        return None
+    v = np.where(ok, v - v[ok].mean(), 0.0)
+    var = float(np.mean(v[ok] ** 2))
+    if var <= 0:
+        return None
+    tau = 1.0
+    for lag in range(1, min(max_lag, len(v) - 1) + 1):
+        both = ok[:-lag] & ok[lag:]
+        if both.sum() < 5:
+            break
+        rho = float(np.mean((v[:-lag] * v[lag:])[both])) / var
+        if rho < cutoff:
+            break
+        tau += 2.0 * rho
+    return tau
 
 
 def nees(err: Any, cov: Any) -> np.ndarray:
@@ -227,6 +255,7 @@ __all__ = [
     "auc",
     "confidence_report",
     "fit_cov_coef",
+    "correlation_frames",
     "fit_cov_scale",
     "kept_fixes",
     "score_features",

@@ -164,7 +164,8 @@ def _graph(
         for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps,
                                             drive.offset0):  # fmt: skip
             graph.add(factor)
-    fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]])
+    inflate = cfg.fix.factor_inflation  # the loop's fixes only (their errors are correlated)
+    fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]] * inflate)
              for k in np.flatnonzero(choice >= 0)]  # fmt: skip
     if anchors is not None:
         fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k]) for k in np.flatnonzero(anchors)]

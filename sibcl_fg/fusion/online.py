@@ -384,7 +384,10 @@ class OnlineSmoother:
             T_init[2] = wrap_rad(T_init[2])
             self._new_values.update(X(self._k), pose2(T_init))
             C_body = world_to_body_cov(C_fix, T_fix[2])
-            noise = gaussian(C_body) if self._relocalize else fix_noise(C_body, self.cfg.fix)
+            if self._relocalize:
+                noise = gaussian(C_body)
+            else:  # the factor's covariance inflated for the fixes' correlated errors
+                noise = fix_noise(C_body * self.cfg.fix.factor_inflation, self.cfg.fix)
             self._new_factors.add(gtsam.PriorFactorPose2(X(self._k), pose2(T_fix), noise))
         # a failed or missing fix in between does not end a run of gated ones
         if decision.used:

@@ -80,6 +80,10 @@ class SmoothConfig:
     # frame's points with the ground features of its own image, moved into the newest frame
     # by the KISS-ICP steps (1: single-frame fixes; more needs a mode with odometry)
     fix_frames: int = 1
+    # a fix from K frames' points gets its covariance times K (the fixes of consecutive
+    # frames share K - 1 frames' points; uninflated, the fusion counts each point K times
+    # and follows the fixes' shared biases: K = 5, six validation drives, thirteenth session)
+    fix_frames_cov_inflate: bool = True
     # the search's other strong modes go to the fusion as alternative fixes (hypotheses)
     fix_alternatives: bool = True
     # m, smallest half window of a fix's search around the fused prior (3 sigma of its

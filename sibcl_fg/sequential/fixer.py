@@ -144,6 +144,7 @@ class SatelliteFixer:
         # anchor_accumulate_frames): the localizer keeps the anchors' (:mod:`.accumulate`)
         self.last_volume: SearchVolume | None = None
         self._keep_volume = cfg.anchor_accumulate_frames > 1
+        self._joined = 1  # frames whose points the latest refinement joined
 
     def refine(
         self,
@@ -174,6 +175,7 @@ class SatelliteFixer:
         self.timing["gafe_s"] += gafe_window_s
         batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
         self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
+        self._joined = 1
         points = self._points(batch, step) if history else None
         window = search_window(self.model, rec, crop, self.cfg.fix_search_min_m)
         pred = self.model.predict(batch, levels, window, points)
@@ -218,6 +220,7 @@ class SatelliteFixer:
         self._history.appendleft((own, np.zeros(3)))
         while len(self._history) > k - 1:
             self._history.pop()
+        self._joined = len(sets)
         return PointSet.cat(sets)
 
     def _read_alternatives(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
@@ -261,6 +264,12 @@ class SatelliteFixer:
             return
         fix = _to_local(self.frame, crop, pose_crop)
         fix[2] = math.remainder(fix[2], 2 * math.pi)
+        if self.cfg.fix_frames_cov_inflate and self._joined > 1:
+            # each frame's points enter `joined` consecutive fixes: as independent factors they
+            # would count each point that many times (K-frame fixes: sigma ~ 1/sqrt(K) of a
+            # single frame's, their errors shared by their neighbours); times K keeps the
+            # information per frame of the single-frame fixes
+            cov = cov * float(self._joined)
         rec.fix, rec.fix_cov = fix, cov
         rec.status = "fix"
         self._read_alternatives(pred, crop, rec)

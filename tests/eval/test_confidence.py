@@ -11,6 +11,7 @@ from sibcl_fg.eval.confidence import (
     CHI2_3_MEDIAN,
     auc,
     confidence_report,
+    correlation_frames,
     fit_cov_coef,
     fit_cov_scale,
     kept_fixes,
@@ -112,3 +113,17 @@ def test_fit_cov_coef_recovers_a_heteroscedastic_factor() -> None:
     sigma_fit = np.sqrt(0.13 * np.exp(X @ c))
     assert auc(-np.full(n, 0.36), good) == 0.5 and auc(-sigma_fit, good) > 0.7
     assert fit_cov_coef(err[:5], P[:5], X[:5]) is None
+
+
+def test_correlation_frames_of_white_and_ar1_errors() -> None:
+    rng = np.random.default_rng(4)
+    assert correlation_frames(rng.normal(size=3000)) == pytest.approx(1.0, abs=0.15)
+    a, x = 0.8, np.zeros(6000)  # AR(1): tau = (1 + a) / (1 - a) = 9 frames
+    for k in range(1, len(x)):
+        x[k] = a * x[k - 1] + rng.normal()
+    assert 7.0 < correlation_frames(x) < 11.0
+    gappy = x.copy()
+    gappy[rng.uniform(size=len(x)) < 0.2] = np.nan  # frames without a fix
+    assert 7.0 < correlation_frames(gappy) < 11.0
+    assert correlation_frames([1.0, np.nan, 2.0]) is None
+    assert correlation_frames(np.ones(50)) is None

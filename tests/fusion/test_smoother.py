@@ -287,3 +287,64 @@ def test_low_quality_fixes_are_rejected_before_the_gate():
     # without a threshold the score is not read (NaN = no score)
     sm2 = OnlineSmoother(FusionConfig(), np.zeros(3), np.diag([1.0, 1.0, 0.01]))
     assert sm2.correct(np.zeros(3), cov, quality=float("nan")).used
+
+
+def _correlated_fix_drive(n: int = 300, seed: int = 3, tau_frames: float = 25.0) -> Drive:
+    """A drive with good odometry and fixes whose errors wander slowly (an AR(1) walk of
+    0.4 m sigma correlated over ``tau_frames``), each reported with a 0.4 m covariance."""
+    rng = np.random.default_rng(seed)
+    T_gt = curvy_path(n, DT_S, speed_mps=8.0, seed=seed)
+    odom = drift_odometry(T_gt, OdomDriftModel(), rng)
+    a = math.exp(-1.0 / tau_frames)
+    e = np.zeros((n, 2))
+    e[0] = rng.normal(0.0, 0.4, 2)
+    for k in range(1, n):
+        e[k] = a * e[k - 1] + rng.normal(0.0, 0.4 * math.sqrt(1 - a * a), 2)
+    fix = T_gt.copy()
+    fix[:, :2] += e
+    fix[:, 2] += rng.normal(0.0, math.radians(0.5), n)
+    cov = np.broadcast_to(np.diag([0.16, 0.16, math.radians(0.5) ** 2]), (n, 3, 3)).copy()
+    return Drive(T_gt, odom, np.full(n - 1, DT_S), fix, cov, np.zeros(n, bool))
+
+
+def test_factor_inflation_averages_correlated_fix_errors():
+    """Fix errors shared by neighbouring frames (correlated over ~10 frames): counted as
+    independent factors the batch follows them; with their covariance inflated the odometry
+    averages them over a longer stretch, and the error falls on every drive."""
+    errs = []
+    for seed in (3, 4, 5, 6):
+        d = _correlated_fix_drive(seed=seed, tau_frames=10.0)
+        e = []
+        for s in (1.0, 4.0):
+            cfg = FusionConfig()
+            cfg.fix.factor_inflation = s
+            poses, _ = smooth_batch(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov,
+                                    np.ones(len(d.T_gt), bool))  # fmt: skip
+            e.append(float(np.median(position_errors_m(poses, d.T_gt))))
+        assert e[0] < 0.8 * float(np.median(position_errors_m(d.fix, d.T_gt)))
+        errs.append(e)
+    ratio = np.array([b / a for a, b in errs])
+    assert np.all(ratio < 0.97) and ratio.mean() < 0.93, errs
+
+
+def test_factor_inflation_leaves_the_online_gate_alone():
+    """Online, the inflation weighs the factors only: the gate's Mahalanobis distance keeps
+    the fix's plain covariance (0.4 m sigma; inflated 4x it would shrink the distances ~3x)."""
+    d = _correlated_fix_drive(n=120, seed=3, tau_frames=10.0)
+    m2 = []
+    for s in (1.0, 4.0):
+        cfg = FusionConfig()
+        cfg.fix.factor_inflation = s
+        _, _, decisions = smooth_online(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov,
+                                        np.zeros(len(d.T_gt), bool))  # fmt: skip
+        assert all(x.used for x in decisions)
+        m2.append(np.array([x.mahalanobis2 for x in decisions[20:]]))
+    ratio = np.median(m2[1] / m2[0])
+    assert 0.7 < ratio < 1.3, ratio
+
+
+def test_factor_inflation_is_range_checked():
+    from sibcl_fg.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="factor_inflation"):
+        from_dict(FusionConfig, {"fix": {"factor_inflation": 0.5}})
