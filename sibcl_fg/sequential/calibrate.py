@@ -93,6 +93,7 @@ def calibrate_fixes(run_dirs: list[str | Path], *, finished: bool = False) -> di
             f"calibrate: {n_ok} of the {len(err)} fixes in {where} have a positive-definite "
             f"covariance (frames.csv fix_cov_*); need >= {MIN_FIXES}"
         )
+
     def med(k: str) -> float | None:
         v = [r[k] for r in corr if r[k] is not None]
         return float(np.median(v)) if v else None
