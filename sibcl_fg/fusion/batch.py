@@ -164,7 +164,7 @@ def _graph(
         for factor in map_bias.bias_factors(cfg.map_bias, drive.step_m, drive.jumps,
                                             drive.offset0):  # fmt: skip
             graph.add(factor)
-    inflate = cfg.fix.factor_inflation  # the loop's fixes only (their errors are correlated)
+    inflate = cfg.fix.inflation  # the loop's fixes only (their errors are correlated)
     fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]] * inflate)
              for k in np.flatnonzero(choice >= 0)]  # fmt: skip
     if anchors is not None:

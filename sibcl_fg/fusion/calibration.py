@@ -1,9 +1,12 @@
 """Calibration of the SIBCL fixes' covariance: fitting it on runs and applying it to a config.
 
 A model's calibration is a JSON file ``{"cov_scale": s, ...}`` next to its checkpoint
-(:func:`calibration_path`), written by ``sibcl-fg calibrate`` from :func:`fit_fix_calibration`.
-:func:`apply_calibration` returns a new :class:`~sibcl_fg.fusion.config.FusionConfig` whose
-``fix.cov_scale`` is multiplied by ``s``; the config it is given stays as it is.
+(:func:`calibration_path`), written by ``sibcl-fg calibrate`` from :func:`fit_fix_calibration`,
+optionally with ``"factor_inflation": f`` (chosen on validation drives: how much the fixes'
+errors are shared by neighbouring frames). :func:`apply_calibration` returns a new
+:class:`~sibcl_fg.fusion.config.FusionConfig` whose ``fix.cov_scale`` is multiplied by ``s``
+and whose ``fix.factor_inflation``, unless the config sets it, is ``f``; the config it is given
+stays as it is.
 """
 
 from __future__ import annotations
@@ -52,8 +55,9 @@ def _calibration_file(
     return path
 
 
-def read_cov_scale(path: str | Path) -> float:
-    """The ``cov_scale`` (finite, > 0) of a calibration JSON; ``ConfigError`` naming the file."""
+def read_calibration(path: str | Path) -> tuple[float, float | None]:
+    """The ``cov_scale`` (finite, > 0) and ``factor_inflation`` (1-1000, None when absent) of
+    a calibration JSON; ``ConfigError`` naming the file and the field."""
     try:
         data = json.loads(Path(path).read_text())
         scale = float(data["cov_scale"])
@@ -63,23 +67,43 @@ def read_cov_scale(path: str | Path) -> float:
         ) from err
     if not (math.isfinite(scale) and scale > 0):
         raise ConfigError(f"calibration {path}: cov_scale must be > 0, got {scale}")
-    return scale
+    raw = data.get("factor_inflation")
+    if raw is None:
+        return scale, None
+    try:
+        inflation = float(raw)
+    except (ValueError, TypeError):
+        inflation = math.nan
+    if not (math.isfinite(inflation) and 1.0 <= inflation <= 1000.0):
+        raise ConfigError(
+            f"calibration {path}: factor_inflation must be a number in [1, 1000], got {raw!r}"
+        )
+    return scale, inflation
+
+
+def read_cov_scale(path: str | Path) -> float:
+    """The ``cov_scale`` (finite, > 0) of a calibration JSON; ``ConfigError`` naming the file."""
+    return read_calibration(path)[0]
 
 
 def apply_calibration(
     fusion: FusionConfig, calibration: str, checkpoint: str | Path | None
 ) -> tuple[FusionConfig, dict[str, Any] | None]:
     """``(config, info)``: a copy of ``fusion`` with ``fix.cov_scale`` multiplied by the
-    ``cov_scale`` of the calibration file, and ``{"file", "cov_scale",
-    "effective_cov_scale"}``; ``(fusion, None)`` without a file. ``calibration``: a JSON path,
+    ``cov_scale`` of the calibration file and ``fix.factor_inflation`` the file's when the
+    config leaves it unset, and ``{"file", "cov_scale", "effective_cov_scale",
+    "factor_inflation"}`` (the one in effect); ``(fusion, None)`` without a file. ``calibration``: a JSON path,
     ``"auto"`` (:func:`calibration_path` of ``checkpoint`` when it exists) or ``""`` (none).
     ``fusion`` itself is never changed."""
     path = _calibration_file(fusion, calibration, checkpoint)
     if path is None:
         return fusion, None
-    scale = read_cov_scale(path)
-    fix = dataclasses.replace(fusion.fix, cov_scale=fusion.fix.cov_scale * scale)
-    info = {"file": str(path), "cov_scale": scale, "effective_cov_scale": fix.cov_scale}
+    scale, inflation = read_calibration(path)
+    own = fusion.fix.factor_inflation
+    fix = dataclasses.replace(fusion.fix, cov_scale=fusion.fix.cov_scale * scale,
+                              factor_inflation=own if own is not None else inflation)  # fmt: skip
+    info = {"file": str(path), "cov_scale": scale, "effective_cov_scale": fix.cov_scale,
+            "factor_inflation": fix.inflation}  # fmt: skip
     return dataclasses.replace(fusion, fix=fix), info
 
 
@@ -107,5 +131,6 @@ __all__ = [
     "apply_calibration",
     "calibration_path",
     "fit_fix_calibration",
+    "read_calibration",
     "read_cov_scale",
 ]

@@ -51,8 +51,9 @@ class FixConfig:
     # unitless, the loop fixes' factors only: their covariance times this. A fix's error is
     # shared by its neighbours (integrated autocorrelation time of the fix errors 4-30 frames
     # on the validation drives, thirteenth session): as independent factors a run of fixes
-    # with one bias outweighs the odometry. The gates and agreement tests keep cov_scale alone
-    factor_inflation: float = 1.0
+    # with one bias outweighs the odometry. The gates and agreement tests keep cov_scale alone.
+    # None: the model calibration's "factor_inflation" (1 without one)
+    factor_inflation: float | None = None
     min_sigma_m: float = 0.05  # m, floor of each position sigma
     min_sigma_yaw_deg: float = 0.1  # deg, floor of the yaw sigma
     max_sigma_m: float = 5.0  # m, fixes with a larger position sigma are rejected
@@ -80,13 +81,19 @@ class FixConfig:
     # until then fixes are held back as "unconfirmed" (0 = the first fix is used as it comes)
     confirm_first: int = 0
 
+    @property
+    def inflation(self) -> float:
+        """The factor on the loop fixes' factor covariance in effect (1 when unset)."""
+        return 1.0 if self.factor_inflation is None else float(self.factor_inflation)
+
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
 
         check_range("min_quality", self.min_quality, ge=0, le=1)
         check_range("confirm_first", self.confirm_first, ge=0, le=1000)
         check_range("cov_scale", self.cov_scale, gt=0)
-        check_range("factor_inflation", self.factor_inflation, ge=1, le=1000)
+        if self.factor_inflation is not None:
+            check_range("factor_inflation", self.factor_inflation, ge=1, le=1000)
         check_range("min_sigma_m", self.min_sigma_m, gt=0)
         check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)
         check_range("max_sigma_m", self.max_sigma_m, gt=0)

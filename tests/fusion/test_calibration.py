@@ -26,7 +26,7 @@ def test_apply_calibration_returns_a_new_config_and_leaves_its_argument(tmp_path
         assert new is not fusion and new.fix is not fusion.fix
         assert new.fix.cov_scale == 15.0 and info["effective_cov_scale"] == 15.0
         assert info == {"file": str(calibration_path(ckpt)), "cov_scale": 7.5,
-                        "effective_cov_scale": 15.0}  # fmt: skip
+                        "effective_cov_scale": 15.0, "factor_inflation": 1.0}  # fmt: skip
         assert to_dict(fusion) == before  # the argument is unchanged
         assert to_dict(new) == {**before, "fix": {**before["fix"], "cov_scale": 15.0}}
 
@@ -38,7 +38,20 @@ def test_no_calibration_keeps_the_config(tmp_path: Path) -> None:
     assert apply_calibration(fusion, "auto", tmp_path / "model.pt") == (fusion, None)  # no file
 
 
-@pytest.mark.parametrize("text", ["{}", "not json", '{"cov_scale": -1}', '{"cov_scale": "x"}'])
+def test_the_calibration_s_factor_inflation_unless_the_config_sets_one(tmp_path: Path) -> None:
+    ckpt = tmp_path / "model.pt"
+    calibration_path(ckpt).write_text(json.dumps({"cov_scale": 0.5, "factor_inflation": 8}))
+    new, info = apply_calibration(FusionConfig(), "auto", ckpt)
+    assert new.fix.factor_inflation == 8.0 and new.fix.inflation == 8.0
+    assert info["factor_inflation"] == 8.0 and new.fix.cov_scale == 0.5
+    own, info = apply_calibration(FusionConfig(fix=FixConfig(factor_inflation=2.0)), "auto", ckpt)
+    assert own.fix.inflation == 2.0 and info["factor_inflation"] == 2.0
+    assert FusionConfig().fix.inflation == 1.0  # no calibration: independent fixes
+
+
+@pytest.mark.parametrize("text", ["{}", "not json", '{"cov_scale": -1}', '{"cov_scale": "x"}',
+                                  '{"cov_scale": 1, "factor_inflation": 0.5}',
+                                  '{"cov_scale": 1, "factor_inflation": "many"}'])
 def test_a_bad_calibration_file_names_itself(tmp_path: Path, text: str) -> None:
     bad = tmp_path / "bad.json"
     bad.write_text(text)
