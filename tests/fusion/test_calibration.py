@@ -49,9 +49,17 @@ def test_the_calibration_s_factor_inflation_unless_the_config_sets_one(tmp_path:
     assert FusionConfig().fix.inflation == 1.0  # no calibration: independent fixes
 
 
-@pytest.mark.parametrize("text", ["{}", "not json", '{"cov_scale": -1}', '{"cov_scale": "x"}',
-                                  '{"cov_scale": 1, "factor_inflation": 0.5}',
-                                  '{"cov_scale": 1, "factor_inflation": "many"}'])
+@pytest.mark.parametrize(
+    "text",
+    [
+        "{}",
+        "not json",
+        '{"cov_scale": -1}',
+        '{"cov_scale": "x"}',
+        '{"cov_scale": 1, "factor_inflation": 0.5}',
+        '{"cov_scale": 1, "factor_inflation": "many"}',
+    ],
+)
 def test_a_bad_calibration_file_names_itself(tmp_path: Path, text: str) -> None:
     bad = tmp_path / "bad.json"
     bad.write_text(text)
