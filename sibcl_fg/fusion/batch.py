@@ -165,12 +165,13 @@ def _graph(
                                             drive.offset0):  # fmt: skip
             graph.add(factor)
     inflate = cfg.fix.inflation  # the loop's fixes only (their errors are correlated)
-    fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]] * inflate)
+    fixes = [(k, drive.cand_pose[k, choice[k]], drive.cand_cov[k, choice[k]], inflate)
              for k in np.flatnonzero(choice >= 0)]  # fmt: skip
     if anchors is not None:
-        fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k]) for k in np.flatnonzero(anchors)]
-    for k, T, C in fixes:
-        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix, kernel or _kernel(cfg))
+        fixes += [(k, drive.anchor_pose[k], drive.anchor_cov[k], 1.0)
+                  for k in np.flatnonzero(anchors)]  # fmt: skip
+    for k, T, C, f in fixes:
+        noise = fix_noise(world_to_body_cov(C, T[2]), cfg.fix, kernel or _kernel(cfg), f)
         if biased:
             graph.add(map_bias.fix_factor(int(k), pose2(T), noise))
         else:

@@ -49,18 +49,21 @@ def check_robust(cfg: FixConfig) -> None:
 
 
 def fix_noise(
-    cov_body: np.ndarray, cfg: FixConfig, robust: str | None = None
+    cov_body: np.ndarray, cfg: FixConfig, robust: str | None = None, inflation: float = 1.0
 ) -> gtsam.noiseModel.Base:
-    """Gaussian noise of a fix wrapped in the M-estimator ``robust`` (default: the configured
-    ``cfg.robust``; width ``cfg.robust_k`` in sigmas)."""
-    base = gaussian(cov_body)
+    """Gaussian noise of a fix, its covariance ``cov_body`` times ``inflation``, wrapped in the
+    M-estimator ``robust`` (default: the configured ``cfg.robust``) of width ``cfg.robust_k``
+    in the fix's own sigmas (those of ``cov_body``): the inflation for errors shared by
+    neighbouring fixes weighs a fix less, it does not make a 3-sigma outlier an inlier."""
+    base = gaussian(cov_body * inflation)
     robust = robust or cfg.robust
+    k = cfg.robust_k / math.sqrt(inflation)
     if robust == "cauchy":
-        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k)
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(k)
     elif robust == "huber":
-        kernel = gtsam.noiseModel.mEstimator.Huber.Create(cfg.robust_k)
+        kernel = gtsam.noiseModel.mEstimator.Huber.Create(k)
     elif robust == "gm":
-        kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(cfg.robust_k)
+        kernel = gtsam.noiseModel.mEstimator.GemanMcClure.Create(k)
     else:
         return base
     return gtsam.noiseModel.Robust.Create(kernel, base)

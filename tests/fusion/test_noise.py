@@ -144,3 +144,21 @@ def test_fit_cov_scale_robust_to_outliers():
     naive = np.nanmedian(nees(err, C)) / CHI2_3_MEDIAN
     assert naive > 4.8  # a plain median is biased by the outliers ...
     assert fit_cov_scale(err, C) == pytest.approx(4.0, rel=0.1)  # ... the fit is not
+
+
+@pytest.mark.parametrize("robust", ["cauchy", "huber", "gm"])
+def test_an_inflated_fix_weighs_less_and_keeps_its_kernel_in_its_own_sigmas(robust: str):
+    """Inflated 8x a fix's information falls 8x, and its robust kernel down-weights a residual
+    as much as the plain fix's does: a 3-sigma outlier stays one."""
+    from sibcl_fg.fusion.config import FixConfig
+    from sibcl_fg.fusion.graph import fix_noise
+
+    C = np.diag([0.04, 0.09, math.radians(0.5) ** 2])
+    cfg = FixConfig()
+    plain, inflated = fix_noise(C, cfg, robust), fix_noise(C, cfg, robust, inflation=8.0)
+    for r in (np.array([0.1, 0.0, 0.0]), np.array([0.6, -0.3, 0.01]), np.array([3.0, 2.0, 0.1])):
+        u1 = float(np.linalg.norm(plain.noise().whiten(r)))
+        u8 = float(np.linalg.norm(inflated.noise().whiten(r)))
+        assert u8 == pytest.approx(u1 / math.sqrt(8.0), rel=1e-9)
+        assert inflated.robust().weight(u8) == pytest.approx(plain.robust().weight(u1), rel=1e-9)
+    assert plain.robust().weight(10.0) < 0.5  # the kernel does act at 10 sigmas
