@@ -144,7 +144,6 @@ class SatelliteFixer:
         # anchor_accumulate_frames): the localizer keeps the anchors' (:mod:`.accumulate`)
         self.last_volume: SearchVolume | None = None
         self._keep_volume = cfg.anchor_accumulate_frames > 1
-        self._joined = 1  # frames whose points the latest refinement joined
 
     def refine(
         self,
@@ -175,13 +174,12 @@ class SatelliteFixer:
         self.timing["gafe_s"] += gafe_window_s
         batch = self._sample(fr, crop, key, (float(lat_p), float(lon_p), float(rec.prior[2])))
         self.timing["sample_s"] += time.perf_counter() - t0 - gafe_window_s
-        self._joined = 1
-        points = self._points(batch, step) if history else None
+        points, joined = self._points(batch, step) if history else (None, 1)
         window = search_window(self.model, rec, crop, self.cfg.fix_search_min_m)
         pred = self.model.predict(batch, levels, window, points)
         self.timing["gafe_s"] += pred["timing"]["gafe_ms"] / 1e3
         self.timing["lm_s"] += pred["timing"]["lm_ms"] / 1e3
-        self._read_prediction(pred, crop, rec)
+        self._read_prediction(pred, crop, rec, joined)
 
     def _sample(
         self, fr: Any, crop: SatCrop, key: str, prior_latlon_yaw: tuple[float, float, float]
@@ -197,12 +195,12 @@ class SatelliteFixer:
         sample = build_sample(raw, self.cfg.sample, init_latlon_yaw=prior_latlon_yaw)
         return collate_samples([sample]).to(self.device)
 
-    def _points(self, batch: Any, step: np.ndarray | None) -> Any:
+    def _points(self, batch: Any, step: np.ndarray | None) -> tuple[Any, int]:
         """The multi-frame point set of this frame and the ones before it (None with
-        ``fix_frames`` 1: the model uses the frame's own)."""
+        ``fix_frames`` 1: the model uses the frame's own) and the number of frames it joins."""
         k = int(self.cfg.fix_frames)
         if k <= 1:
-            return None
+            return None, 1
         from sibcl_fg.models import PointSet
 
         t0 = time.perf_counter()
@@ -220,8 +218,7 @@ class SatelliteFixer:
         self._history.appendleft((own, np.zeros(3)))
         while len(self._history) > k - 1:
             self._history.pop()
-        self._joined = len(sets)
-        return PointSet.cat(sets)
+        return PointSet.cat(sets), len(sets)
 
     def _read_alternatives(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
         """The search's other modes in the local frame, with the fix's covariance widened by
@@ -242,8 +239,11 @@ class SatelliteFixer:
         rec.alternatives[:, 2] = wrap_rad(rec.alternatives[:, 2])
         rec.alternatives_cov = np.broadcast_to(rec.fix_cov + widen, (len(alts), 3, 3)).copy()
 
-    def _read_prediction(self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord) -> None:
-        """The model's output -> the record's fix in the drive's local frame, or ``failed``."""
+    def _read_prediction(
+        self, pred: dict[str, Any], crop: SatCrop, rec: FrameRecord, joined: int = 1
+    ) -> None:
+        """The model's output -> the record's fix in the drive's local frame, or ``failed``;
+        ``joined``: the frames whose points the fix used."""
         pose_crop = pred["pose"][0].detach().cpu().double().numpy()
         failed = bool(pred["failed"][0])
         cov = pred["covariance"][0].detach().cpu().double().numpy()
@@ -264,12 +264,12 @@ class SatelliteFixer:
             return
         fix = _to_local(self.frame, crop, pose_crop)
         fix[2] = math.remainder(fix[2], 2 * math.pi)
-        if self.cfg.fix_frames_cov_inflate and self._joined > 1:
+        if self.cfg.fix_frames_cov_inflate and joined > 1:
             # each frame's points enter `joined` consecutive fixes: as independent factors they
             # would count each point that many times (K-frame fixes: sigma ~ 1/sqrt(K) of a
             # single frame's, their errors shared by their neighbours); times K keeps the
             # information per frame of the single-frame fixes
-            cov = cov * float(self._joined)
+            cov = cov * float(joined)
         rec.fix, rec.fix_cov = fix, cov
         rec.status = "fix"
         self._read_alternatives(pred, crop, rec)
