@@ -81,11 +81,6 @@ def read_calibration(path: str | Path) -> tuple[float, float | None]:
     return scale, inflation
 
 
-def read_cov_scale(path: str | Path) -> float:
-    """The ``cov_scale`` (finite, > 0) of a calibration JSON; ``ConfigError`` naming the file."""
-    return read_calibration(path)[0]
-
-
 def apply_calibration(
     fusion: FusionConfig, calibration: str, checkpoint: str | Path | None
 ) -> tuple[FusionConfig, dict[str, Any] | None]:
@@ -133,5 +128,4 @@ __all__ = [
     "calibration_path",
     "fit_fix_calibration",
     "read_calibration",
-    "read_cov_scale",
 ]

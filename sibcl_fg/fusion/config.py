@@ -49,7 +49,7 @@ class FixConfig:
 
     cov_scale: float = 1.0  # unitless, multiplies the solver covariance (fit with fit_cov_scale)
     # unitless, the loop fixes' factors only: their covariance times this. A fix's error is
-    # shared by its neighbours (integrated autocorrelation time of the fix errors 4-30 frames
+    # shared by its neighbours (integrated autocorrelation time of the fix errors 4-28 frames
     # on the validation drives, thirteenth session): as independent factors a run of fixes
     # with one bias outweighs the odometry. The gates and agreement tests keep cov_scale alone.
     # None: the model calibration's "factor_inflation" (1 without one)
