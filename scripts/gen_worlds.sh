@@ -13,8 +13,8 @@
 #   scripts/gen_worlds.sh seqval  # rural 203 again, into data/seqval: the sequential choices'
 #                                 # rural validation town with the rural ground relief, where
 #                                 # data/val/rural_203 predates it and stays the campaign's
-#   scripts/gen_worlds.sh seqval300  # 6 more validation towns for the sequential choices (two
-#                                 # per style), seeds 211-216, 1 drive x 300 frames, as long as
+#   scripts/gen_worlds.sh seqval300  # 9 more validation towns for the sequential choices (three
+#                                 # per style), seeds 211-219, 1 drive x 300 frames, as long as
 #                                 # the held-out drives the goals are measured on
 # Models and settings are chosen on `val` only; `test` is reported, never tuned on. The demo
 # uses seeds 301+. Each finished world is moved into place, so a rerun resumes; JOBS=2 runs
@@ -31,7 +31,7 @@ case "${1:-}" in
                suburb:407 downtown:408 rural:409"; args="--drives 1 --frames 120" ;;
   seq) specs="suburb:501 downtown:502 rural:503"; args="--drives 1 --frames 300" ;;
   seqval) specs="rural:203"; args="--drives 1 --frames 120" ;;
-  seqval300) specs="suburb:211 downtown:212 rural:213 rural:214 downtown:215 suburb:216"; args="--drives 1 --frames 300" ;;
+  seqval300) specs="suburb:211 downtown:212 rural:213 rural:214 downtown:215 suburb:216 suburb:217 downtown:218 rural:219"; args="--drives 1 --frames 300" ;;
   *) echo "usage: $0 train|val|test|seq|seqval|seqval300" >&2; exit 2 ;;
 esac
 mkdir -p "data/$1"

@@ -490,6 +490,7 @@ def solve_batch(
             n_used = int((choice >= 0).sum())
     ref = _referee(cfg, drive, sol)
     fallback = _too_few_agree(cfg, n_used, int(inlier.sum()))
+    counted = (int(inlier.sum()), n_used, "fixes")  # what the fallback counted, for its log
     if ref.solution is not None and (ref.verdict == "anchors" or fallback):
         # the loop refuted (or its fixes too few to trust): the anchors' drive with the loop
         # fixes that agree with it (their nearest candidate), solved from it; the anchors then
@@ -504,11 +505,11 @@ def solve_batch(
         n_used, rounds = int((choice >= 0).sum()), 0
         agree = int(_anchors_agreeing(cfg, drive, sol.in_map()).sum())
         fallback = _too_few_agree(cfg, ref.n_anchors, agree)
+        counted = (agree, ref.n_anchors, "anchors")
     if not fallback and cfg.fallback.refit_inliers and n_used:
         sol, choice, inlier, graph = _refit(cfg, drive, sol, choice, ref.verdict == "anchors")
     if fallback:
-        log.warning("batch: only %d of %d fixes agree with the result: odometry only",
-                    int(inlier.sum()), n_used)  # fmt: skip
+        log.warning("batch: only %d of %d %s agree with the result: odometry only", *counted)
         choice = np.full(n, -1)
         graph = _graph(cfg, drive, choice)
         sol = _optimise(cfg, drive, graph, drive.start)

@@ -3,7 +3,9 @@ never-worse fallback to odometry, on simulated drives."""
 
 from __future__ import annotations
 
+import logging
 import math
+import re
 
 import numpy as np
 import pytest
@@ -462,6 +464,26 @@ def test_anchors_replace_fixes_that_are_too_few_to_trust():
                       anchors=_anchors(rng, T_gt, cov, outliers=0.1))  # fmt: skip
     assert res.referee == "anchors" and not res.fallback
     assert np.median(position_errors_m(res.poses, T_gt)) < 1.0
+
+
+def test_the_fallback_says_whether_fixes_or_anchors_were_too_few(caplog):
+    """Scattered loop fixes: the fallback counts the fixes; scattered anchors too: it counts
+    the anchors, and its log line says which (it had said "fixes" with the anchors' count)."""
+    rng, T_gt, odom, fix, cov = _drive(12)
+    cfg = FusionConfig()
+    dt, use = np.full(N - 1, DT_S), np.ones(N, bool)
+    scattered = fix.copy()
+    scattered[:, :2] += rng.uniform(-30, 30, (N, 2))
+    prior = _rigidly_moved(T_gt, 20.0, (6.0, 6.0))[0]
+    args = (cfg, prior, BOX_PRIOR_COV, odom, dt, scattered, cov, use)
+    with caplog.at_level(logging.WARNING, logger="sibcl_fg.fusion.batch"):
+        res = solve_batch(*args)
+    assert res.fallback and re.search(r"only \d+ of \d+ fixes agree", caplog.text)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="sibcl_fg.fusion.batch"):
+        res = solve_batch(*args, anchors=_anchors(rng, T_gt, cov, outliers=1.0))
+    assert res.referee == "anchors" and res.fallback and res.anchor_inliers == 0
+    assert f"only 0 of {res.n_anchors} anchors agree" in caplog.text
 
 
 def test_refit_on_inliers_removes_the_pull_of_consistent_outliers():
