@@ -451,17 +451,22 @@ def test_anchors_refute_a_loop_locked_onto_a_wrong_drive():
     assert solve_batch(*args, initial=wrong_drive, anchors=(few, cov)).referee == "off"
 
 
-def test_anchors_replace_fixes_that_are_too_few_to_trust():
-    """Every loop fix wrong and scattered (the fallback would leave the odometry alone from a
-    wrong prior): good anchors give the drive instead."""
-    rng, T_gt, odom, fix, cov = _drive(12)
-    cfg = FusionConfig()
+def _scattered_loop(seed: int):
+    """A drive whose loop fixes are all scattered 0-30 m, from a prior 20 deg and 8.5 m off:
+    (rng, truth, fix covariances, the positional arguments of solve_batch)."""
+    rng, T_gt, odom, fix, cov = _drive(seed)
     dt, use = np.full(N - 1, DT_S), np.ones(N, bool)
     scattered = fix.copy()
     scattered[:, :2] += rng.uniform(-30, 30, (N, 2))
     prior = _rigidly_moved(T_gt, 20.0, (6.0, 6.0))[0]
-    res = solve_batch(cfg, prior, BOX_PRIOR_COV, odom, dt, scattered, cov, use,
-                      anchors=_anchors(rng, T_gt, cov, outliers=0.1))  # fmt: skip
+    return rng, T_gt, cov, (FusionConfig(), prior, BOX_PRIOR_COV, odom, dt, scattered, cov, use)
+
+
+def test_anchors_replace_fixes_that_are_too_few_to_trust():
+    """Every loop fix wrong and scattered (the fallback would leave the odometry alone from a
+    wrong prior): good anchors give the drive instead."""
+    rng, T_gt, cov, args = _scattered_loop(12)
+    res = solve_batch(*args, anchors=_anchors(rng, T_gt, cov, outliers=0.1))
     assert res.referee == "anchors" and not res.fallback
     assert np.median(position_errors_m(res.poses, T_gt)) < 1.0
 
@@ -469,13 +474,7 @@ def test_anchors_replace_fixes_that_are_too_few_to_trust():
 def test_the_fallback_says_whether_fixes_or_anchors_were_too_few(caplog):
     """Scattered loop fixes: the fallback counts the fixes; scattered anchors too: it counts
     the anchors, and its log line says which (it had said "fixes" with the anchors' count)."""
-    rng, T_gt, odom, fix, cov = _drive(12)
-    cfg = FusionConfig()
-    dt, use = np.full(N - 1, DT_S), np.ones(N, bool)
-    scattered = fix.copy()
-    scattered[:, :2] += rng.uniform(-30, 30, (N, 2))
-    prior = _rigidly_moved(T_gt, 20.0, (6.0, 6.0))[0]
-    args = (cfg, prior, BOX_PRIOR_COV, odom, dt, scattered, cov, use)
+    rng, T_gt, cov, args = _scattered_loop(12)
     with caplog.at_level(logging.WARNING, logger="sibcl_fg.fusion.batch"):
         res = solve_batch(*args)
     assert res.fallback and re.search(r"only \d+ of \d+ fixes agree", caplog.text)
