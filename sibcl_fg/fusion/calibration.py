@@ -99,7 +99,8 @@ def apply_calibration(
     fix = dataclasses.replace(fusion.fix, cov_scale=fusion.fix.cov_scale * scale,
                               factor_inflation=own if own is not None else inflation)  # fmt: skip
     info = {"file": str(path), "cov_scale": scale, "effective_cov_scale": fix.cov_scale,
-            "factor_inflation": fix.inflation}  # fmt: skip
+            "factor_inflation": fix.inflation,
+            "online_factor_inflation": fix.online_inflation}  # fmt: skip
     return dataclasses.replace(fusion, fix=fix), info
 
 

@@ -54,6 +54,10 @@ class FixConfig:
     # with one bias outweighs the odometry. The gates and agreement tests keep cov_scale alone.
     # None: the model calibration's "factor_inflation" (1 without one)
     factor_inflation: float | None = None
+    # unitless, the same for the online pass's fix factors alone (iSAM2; the batch and the
+    # causal rebatch keep factor_inflation): a filter has no later fixes to average, and
+    # weaker fixes leave a wrong start later. None: factor_inflation
+    online_factor_inflation: float | None = None
     min_sigma_m: float = 0.05  # m, floor of each position sigma
     min_sigma_yaw_deg: float = 0.1  # deg, floor of the yaw sigma
     max_sigma_m: float = 5.0  # m, fixes with a larger position sigma are rejected
@@ -86,6 +90,13 @@ class FixConfig:
         """The factor on the loop fixes' factor covariance in effect (1 when unset)."""
         return 1.0 if self.factor_inflation is None else float(self.factor_inflation)
 
+    @property
+    def online_inflation(self) -> float:
+        """The factor on the online pass's fix factors in effect (:attr:`inflation` when
+        ``online_factor_inflation`` is unset)."""
+        v = self.online_factor_inflation
+        return self.inflation if v is None else float(v)
+
     def __post_init__(self) -> None:
         from sibcl_fg.config import check_range
 
@@ -94,6 +105,8 @@ class FixConfig:
         check_range("cov_scale", self.cov_scale, gt=0)
         if self.factor_inflation is not None:
             check_range("factor_inflation", self.factor_inflation, ge=1, le=1000)
+        if self.online_factor_inflation is not None:
+            check_range("online_factor_inflation", self.online_factor_inflation, ge=1, le=1000)
         check_range("min_sigma_m", self.min_sigma_m, gt=0)
         check_range("min_sigma_yaw_deg", self.min_sigma_yaw_deg, gt=0)
         check_range("max_sigma_m", self.max_sigma_m, gt=0)

@@ -387,7 +387,7 @@ class OnlineSmoother:
             if self._relocalize:
                 noise = gaussian(C_body)
             else:  # the factor's covariance inflated for the fixes' correlated errors
-                noise = fix_noise(C_body, self.cfg.fix, inflation=self.cfg.fix.inflation)
+                noise = fix_noise(C_body, self.cfg.fix, inflation=self.cfg.fix.online_inflation)
             self._new_factors.add(gtsam.PriorFactorPose2(X(self._k), pose2(T_fix), noise))
         # a failed or missing fix in between does not end a run of gated ones
         if decision.used:

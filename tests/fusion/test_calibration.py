@@ -26,7 +26,8 @@ def test_apply_calibration_returns_a_new_config_and_leaves_its_argument(tmp_path
         assert new is not fusion and new.fix is not fusion.fix
         assert new.fix.cov_scale == 15.0 and info["effective_cov_scale"] == 15.0
         assert info == {"file": str(calibration_path(ckpt)), "cov_scale": 7.5,
-                        "effective_cov_scale": 15.0, "factor_inflation": 1.0}  # fmt: skip
+                        "effective_cov_scale": 15.0, "factor_inflation": 1.0,
+                        "online_factor_inflation": 1.0}  # fmt: skip
         assert to_dict(fusion) == before  # the argument is unchanged
         assert to_dict(new) == {**before, "fix": {**before["fix"], "cov_scale": 15.0}}
 

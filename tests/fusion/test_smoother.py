@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sibcl_fg.fusion import FusionConfig, OnlineSmoother, smooth_batch, smooth_online
+from sibcl_fg.fusion import FusionConfig, OnlineSmoother, smooth_batch, smooth_online, solve_batch
 from sibcl_fg.fusion.noise import position_sigma_m
 from sibcl_fg.fusion.se2 import compose, dead_reckon, scale_twist
 from sibcl_fg.fusion.simulate import (
@@ -343,8 +343,38 @@ def test_factor_inflation_leaves_the_online_gate_alone():
     assert 0.7 < ratio < 1.3, ratio
 
 
-def test_factor_inflation_is_range_checked():
+def test_online_factor_inflation_sets_the_online_pass_apart():
+    """online_factor_inflation weighs the online pass's factors alone: online, F = 8 with it at
+    1 is F = 1; unset, the online pass takes factor_inflation; the batch never reads it."""
+    d = _correlated_fix_drive(n=80, seed=4, tau_frames=10.0)
+    failed = np.zeros(len(d.T_gt), bool)
+
+    def online(**fix):
+        cfg = FusionConfig()
+        for k, v in fix.items():
+            setattr(cfg.fix, k, v)
+        poses, _, _ = smooth_online(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov,
+                                    failed)  # fmt: skip
+        return poses
+
+    def batch(**fix):
+        cfg = FusionConfig()
+        for k, v in fix.items():
+            setattr(cfg.fix, k, v)
+        use = np.ones(len(d.T_gt), bool)
+        return solve_batch(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov, use).poses
+
+    plain, inflated = online(factor_inflation=1.0), online(factor_inflation=8.0)
+    assert np.abs(inflated - plain).max() > 1e-3  # the inflation does act online
+    np.testing.assert_allclose(online(factor_inflation=8.0, online_factor_inflation=1.0), plain)
+    np.testing.assert_allclose(online(factor_inflation=1.0, online_factor_inflation=8.0), inflated)
+    np.testing.assert_allclose(batch(factor_inflation=8.0, online_factor_inflation=1.0),
+                               batch(factor_inflation=8.0))  # fmt: skip
+
+
+@pytest.mark.parametrize("key", ["factor_inflation", "online_factor_inflation"])
+def test_factor_inflation_is_range_checked(key):
     from sibcl_fg.config import ConfigError, from_dict
 
-    with pytest.raises(ConfigError, match="factor_inflation"):
-        from_dict(FusionConfig, {"fix": {"factor_inflation": 0.5}})
+    with pytest.raises(ConfigError, match=key):
+        from_dict(FusionConfig, {"fix": {key: 0.5}})
