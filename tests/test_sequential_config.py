@@ -40,6 +40,7 @@ def test_smooth_leaves_the_callers_config_unchanged(synth_root: Path, tmp_path: 
     assert to_dict(cfg) == before and cfg.fusion.fix.cov_scale == 2
     assert summary["calibration"] == {"file": str(calib), "cov_scale": 7.5,
                                       "effective_cov_scale": 15.0,
-                                      "factor_inflation": 1.0}  # fmt: skip
+                                      "factor_inflation": 1.0,
+                                      "online_factor_inflation": 1.0}  # fmt: skip
     # the run's config.yaml is the config it ran with (the calibration applied)
     assert yaml.safe_load((out / "config.yaml").read_text())["fusion"]["fix"]["cov_scale"] == 15.0
