@@ -87,7 +87,8 @@ def apply_calibration(
     """``(config, info)``: a copy of ``fusion`` with ``fix.cov_scale`` multiplied by the
     ``cov_scale`` of the calibration file and ``fix.factor_inflation`` the file's when the
     config leaves it unset, and ``{"file", "cov_scale", "effective_cov_scale",
-    "factor_inflation"}`` (the one in effect); ``(fusion, None)`` without a file.
+    "factor_inflation", "online_factor_inflation"}`` (the ones in effect); ``(fusion, None)``
+    without a file.
     ``calibration``: a JSON path, ``"auto"`` (:func:`calibration_path` of ``checkpoint`` when
     it exists) or ``""`` (none).
     ``fusion`` itself is never changed."""
