@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sibcl_fg.fusion import FusionConfig, OnlineSmoother, smooth_batch, smooth_online, solve_batch
+from sibcl_fg.fusion.config import FixConfig
 from sibcl_fg.fusion.noise import position_sigma_m
 from sibcl_fg.fusion.se2 import compose, dead_reckon, scale_twist
 from sibcl_fg.fusion.simulate import (
@@ -347,22 +348,18 @@ def test_online_factor_inflation_sets_the_online_pass_apart():
     """online_factor_inflation weighs the online pass's factors alone: online, F = 8 with it at
     1 is F = 1; unset, the online pass takes factor_inflation; the batch never reads it."""
     d = _correlated_fix_drive(n=80, seed=4, tau_frames=10.0)
-    failed = np.zeros(len(d.T_gt), bool)
+    failed, use = np.zeros(len(d.T_gt), bool), np.ones(len(d.T_gt), bool)
+
+    def cfg_with(**fix) -> FusionConfig:
+        return FusionConfig(fix=FixConfig(**fix))
 
     def online(**fix):
-        cfg = FusionConfig()
-        for k, v in fix.items():
-            setattr(cfg.fix, k, v)
-        poses, _, _ = smooth_online(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov,
-                                    failed)  # fmt: skip
-        return poses
+        return smooth_online(cfg_with(**fix), d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix,
+                             d.cov, failed)[0]  # fmt: skip
 
     def batch(**fix):
-        cfg = FusionConfig()
-        for k, v in fix.items():
-            setattr(cfg.fix, k, v)
-        use = np.ones(len(d.T_gt), bool)
-        return solve_batch(cfg, d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov, use).poses
+        return solve_batch(cfg_with(**fix), d.T_gt[0], PRIOR_COV, d.odom, d.dt_s, d.fix, d.cov,
+                           use).poses  # fmt: skip
 
     plain, inflated = online(factor_inflation=1.0), online(factor_inflation=8.0)
     assert np.abs(inflated - plain).max() > 1e-3  # the inflation does act online
